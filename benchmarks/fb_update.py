@@ -1,0 +1,172 @@
+"""Speed of one FB training update (cfb_lib.fb.FBAgent.update, batch sampling included), fp32 and bf16 autocast.
+
+    python benchmarks/fb_update.py --arch paper --json [--steps N] [--threads T]
+    python benchmarks/fb_update.py --arch default --f-hidden 512 --batch-size 512 --json
+
+Prints the median ms per update over `--steps` timed updates (after `--warmup` untimed ones), the matmul
+GFLOP/s this achieves, and the machine's fp32 (and bf16) GEMM GFLOP/s, measured with a big torch.mm before and
+after the updates (the median of both series; the peak varies with the load of the machine).
+
+FLOP count (matmuls only; 1 MAC = 2 FLOP; n = batch, d = z_dim; a Linear(i, o) costs i*o MAC per sample):
+  forward                     1x  every Linear that runs
+  weight gradient             1x  Linear whose parameters are being trained in that pass
+  input gradient              1x  Linear whose input needs a gradient (not the first layer of a network fed
+                                  with data or z, which need none)
+  One update runs: B(s) for z mixing (fwd), pi(s', z) (fwd), target F and B (fwd), online F(s, a, z) and
+  B(s') (fwd + weight grad + input grad), the matrices F B^T [2n, n], target F B^T and B B^T [n, n]
+  (fwd + grads where trained), pi(s, z) (fwd + grads) and F(s, pi(s, z), z) with F frozen: fwd, plus
+  input gradients along the action's path (P_F(s, a) and both heads; P_F(s, z) needs none).
+  `gflop_per_update` counts exactly this work. `gflop_per_update_nominal` uses the 3x rule for every
+  trained network pass and also counts F's weight gradients in the actor loss (what a straightforward
+  implementation computes and then discards); ms against it gives `nominal_gflops`, comparable across
+  implementations. `fraction_of_gemm_peak` = achieved_gflops / gemm_gflops_fp32 (fp32 and bf16 alike).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+from torch import nn
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from cfb_lib.fb import FBAgent, FBArch, FBConfig  # noqa: E402
+
+ARCHS = {
+    "paper": dict(arch={}, batch_size=512),
+    "default": dict(arch=dict(preprocessor_hidden_dim=256, preprocessor_output_dim=256, f_hidden_dim=256,
+                              actor_hidden_dim=256, b_hidden_dim=256, b_hidden_layers=3, z_dim=100),
+                    batch_size=256),
+}
+
+
+def _macs(net: nn.Module) -> int:
+    return sum(m.in_features * m.out_features for m in net.modules() if isinstance(m, nn.Linear))
+
+
+def _first(seq: nn.Sequential) -> int:
+    return seq[0].in_features * seq[0].out_features
+
+
+def count_flops(agent: FBAgent, n: int) -> tuple[float, float]:
+    """(exact, nominal) matmul FLOPs of one update, following the module docstring."""
+    m = agent.model
+    F, B, pi = m.forward_map, m.backward_map, m.actor
+    d = agent.cfg.arch.z_dim
+    f, b, a = _macs(F), _macs(B), _macs(pi)
+    f_first = _first(F.pre_sa) + _first(F.pre_sz)
+    a_first = _first(pi.pre_s) + _first(pi.pre_sz)
+    heads = sum(_macs(h) for h in F.heads)
+    per_sample = (
+        b + a + f + b  # z mixing B(s), pi(s', z), target F, target B
+        + 3 * f - f_first + 3 * b - _first(B.net)  # online F and B with gradients
+        + 3 * a - a_first  # actor with gradients
+        + f + _macs(F.pre_sa) + heads  # frozen F in the actor loss: forward + input grads along the action
+    )
+    matrices = 3 * 2 * n * n * d + 2 * n * n * d + 3 * n * n * d  # F B^T (trained), target F B^T, B B^T (trained)
+    nominal_per_sample = b + a + f + b + 3 * f + 3 * b + 3 * a + 3 * f
+    return 2.0 * (n * per_sample + matrices), 2.0 * (n * nominal_per_sample + matrices)
+
+
+def gemm_gflops(dtype: torch.dtype, size: int, reps: int) -> list[float]:
+    x, y = torch.randn(size, size).to(dtype), torch.randn(size, size).to(dtype)
+    x @ y  # warm-up
+    out = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        x @ y
+        out.append(2 * size**3 / (time.perf_counter() - t) / 1e9)
+    return out
+
+
+def time_updates(cfg: FBConfig, warmup: int, steps: int, n_data: int = 100_000) -> tuple[list[float], FBAgent]:
+    agent = FBAgent(cfg, "cpu")
+    gen = torch.Generator().manual_seed(0)
+    obs = torch.rand(n_data, cfg.arch.obs_dim) * 0.6 - 0.3
+    act = torch.rand(n_data, cfg.arch.action_dim) * 2 - 1
+    nxt = obs + 0.01 * torch.randn(n_data, cfg.arch.obs_dim)
+
+    def update():
+        idx = torch.randint(n_data, (cfg.batch_size,), generator=gen)
+        return agent.update(obs[idx], act[idx], nxt[idx], gen)
+
+    for _ in range(warmup):
+        update()
+    times = []
+    for _ in range(steps):
+        t = time.perf_counter()
+        losses = update()
+        losses.sum().item()  # make sure the step is finished (no-op on CPU)
+        times.append((time.perf_counter() - t) * 1e3)
+    return times, agent
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--arch", choices=sorted(ARCHS), default="paper")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--steps", type=int, default=5, help="timed updates per precision")
+    p.add_argument("--warmup", type=int, default=2, help="untimed updates per precision")
+    p.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
+    p.add_argument("--precisions", default="fp32,bf16", help="comma-separated subset of fp32,bf16")
+    p.add_argument("--gemm-size", type=int, default=4096)
+    p.add_argument("--gemm-reps", type=int, default=3, help="big-GEMM repetitions before and after the updates")
+    for name, field in FBArch.__dataclass_fields__.items():
+        p.add_argument("--" + name.replace("_", "-").replace("preprocessor", "pre"), dest=name, type=int,
+                       default=None, help=f"override arch.{name}")
+    p.add_argument("--batch-size", type=int, default=None)
+    args = p.parse_args(argv)
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    preset = ARCHS[args.arch]
+    arch = dict(preset["arch"])
+    arch.update({k: getattr(args, k) for k in FBArch.__dataclass_fields__ if getattr(args, k) is not None})
+    batch = args.batch_size or preset["batch_size"]
+
+    peak32 = gemm_gflops(torch.float32, args.gemm_size, args.gemm_reps)
+    peak16 = gemm_gflops(torch.bfloat16, args.gemm_size, args.gemm_reps)
+    results = {}
+    flops = nominal = None
+    for prec in args.precisions.split(","):
+        cfg = FBConfig(arch=FBArch(**arch), batch_size=batch, bf16=(prec == "bf16"), device="cpu")
+        times, agent = time_updates(cfg, args.warmup, args.steps)
+        flops, nominal = count_flops(agent, batch)
+        results[prec] = {"ms_per_update": round(statistics.median(times), 2), "ms_all": [round(t, 1) for t in times]}
+        del agent
+    peak32 += gemm_gflops(torch.float32, args.gemm_size, args.gemm_reps)
+    peak16 += gemm_gflops(torch.bfloat16, args.gemm_size, args.gemm_reps)
+    gemm32, gemm16 = statistics.median(peak32), statistics.median(peak16)
+    for r in results.values():
+        r["achieved_gflops"] = round(flops / r["ms_per_update"] / 1e6, 1)
+        r["nominal_gflops"] = round(nominal / r["ms_per_update"] / 1e6, 1)
+        r["fraction_of_gemm_peak"] = round(r["achieved_gflops"] / gemm32, 3)
+    out = {
+        "arch": args.arch, "fb_arch": dataclasses.asdict(FBArch(**arch)), "batch_size": batch,
+        "threads": torch.get_num_threads(), "torch": torch.__version__, "cpu": platform.processor() or platform.machine(),
+        "steps": args.steps, "warmup": args.warmup,
+        "gflop_per_update": round(flops / 1e9, 2), "gflop_per_update_nominal": round(nominal / 1e9, 2),
+        "gemm_gflops_fp32": round(gemm32, 1), "gemm_gflops_fp32_all": [round(g) for g in peak32],
+        "gemm_gflops_bf16": round(gemm16, 1), "gemm_size": args.gemm_size,
+        **results,
+    }
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        print(f"{args.arch}: {out['gflop_per_update']} GFLOP/update; fp32 GEMM peak {out['gemm_gflops_fp32']} GFLOP/s")
+        for prec, r in results.items():
+            print(f"  {prec}: {r['ms_per_update']} ms/update, {r['achieved_gflops']} GFLOP/s "
+                  f"({100 * r['fraction_of_gemm_peak']:.0f} % of the fp32 GEMM peak)")
+    return out
+
+
+if __name__ == "__main__":
+    main()

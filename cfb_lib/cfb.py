@@ -1,0 +1,96 @@
+"""Contextual FB (CFB): relabel train-context rewards with the classifiers' Δr, then infer z as FB does.
+
+For a task with reward r and K reward-labelled train-context transitions (s_k, a_k, s'_k, r_k):
+
+    vanilla FB:  z = sqrt(d) · normalize( mean_k  r_k            · B(s'_k) )                 (paper Eq. 3)
+    CFB:         z = sqrt(d) · normalize( mean_k (r_k + Δr_k)    · B(s'_k) ),  Δr_k = Δr(s_k, a_k, s'_k)
+
+with Δr from the context classifiers (`cfb_lib.classifiers`, Eq. 6 in DARC's form). A large negative Δr
+marks a transition that is possible in the train context but not in the test context, so its B(s') is
+pushed out of z and the policy π(·, z) avoids it.
+
+Train context: there Δr = 0 by definition (both "datasets" come from the same dynamics), so FB and CFB
+are identical (the paper's note under Table 1). Callers pass `classifier=None` for the train context,
+which is exactly vanilla FB; no classifier is trained against the train context itself.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+
+
+class TaskInferenceModel(Protocol):
+    """What `infer_task` needs of an FB model."""
+
+    def infer_z(self, next_obs: torch.Tensor, rewards: torch.Tensor) -> torch.Tensor:
+        """z = sqrt(d) · normalize(mean_k r_k B(s'_k)) from next_obs [K, obs] and rewards [K]; returns [d]."""
+        ...
+
+
+class DeltaRClassifier(Protocol):
+    """What `infer_task` needs of a context classifier (`cfb_lib.classifiers.ContextClassifier`)."""
+
+    def delta_r(self, obs: Any, actions: Any, next_obs: Any) -> torch.Tensor:
+        """Δr(s, a, s') for n transitions; returns [n]."""
+        ...
+
+
+def relabel(rewards: np.ndarray, delta_r: np.ndarray, scale: float = 1.0) -> np.ndarray:
+    """CFB rewards r + scale · Δr, float32 [K] (DARC's delta_r_scale; the paper uses 1)."""
+    r = np.asarray(rewards, dtype=np.float32)
+    d = np.asarray(delta_r, dtype=np.float32)
+    if r.ndim != 1 or d.shape != r.shape:
+        raise ValueError(f"rewards and delta_r must both have shape [K], got {r.shape} and {d.shape}")
+    if not np.isfinite(d).all():
+        raise ValueError("delta_r contains non-finite values")
+    return (r + np.float32(scale) * d).astype(np.float32)
+
+
+def _model_device(model: Any) -> torch.device:
+    """Device of the model's first parameter; CPU for a model without parameters."""
+    params = getattr(model, "parameters", None)
+    if callable(params):
+        try:
+            return next(iter(params())).device
+        except StopIteration:
+            pass
+    return torch.device("cpu")
+
+
+def infer_task(model: TaskInferenceModel, next_obs: np.ndarray, rewards: np.ndarray, *,
+               classifier: DeltaRClassifier | None = None, obs: np.ndarray | None = None,
+               actions: np.ndarray | None = None, delta_r_scale: float = 1.0) -> tuple[torch.Tensor, np.ndarray]:
+    """Infer the task vector z from K reward-labelled train-context transitions.
+
+    Vanilla FB when `classifier` is None (rewards used unchanged; use this for the train context, where
+    Δr = 0); CFB otherwise, with rewards r + delta_r_scale · Δr(s, a, s') (needs `obs` and `actions`).
+    Arrays are numpy: next_obs [K, obs], rewards [K], obs [K, obs], actions [K, act]. They are sent to the
+    model's device. Returns (z [d] from `model.infer_z`, the rewards used as a float32 numpy array [K]).
+    """
+    s2 = np.asarray(next_obs, dtype=np.float32)
+    r = np.asarray(rewards, dtype=np.float32)
+    if s2.ndim != 2 or r.ndim != 1 or len(r) != len(s2):
+        raise ValueError(f"next_obs must be [K, obs] and rewards [K], got {s2.shape} and {r.shape}")
+    if len(r) == 0:
+        raise ValueError("infer_task needs at least one reward-labelled transition")
+    if not np.isfinite(r).all():
+        raise ValueError("rewards contain non-finite values")
+    if classifier is None:
+        used = r.copy()
+    else:
+        if obs is None or actions is None:
+            raise ValueError("CFB (classifier given) needs obs and actions to compute Δr(s, a, s')")
+        s = np.asarray(obs, dtype=np.float32)
+        a = np.asarray(actions, dtype=np.float32)
+        if len(s) != len(r) or len(a) != len(r):
+            raise ValueError(f"obs ({len(s)}), actions ({len(a)}) and rewards ({len(r)}) need the same K")
+        dr = classifier.delta_r(s, a, s2)
+        dr = dr.detach().cpu().numpy() if isinstance(dr, torch.Tensor) else np.asarray(dr)
+        used = relabel(r, dr.reshape(-1), delta_r_scale)
+    device = _model_device(model)
+    with torch.no_grad():
+        z = model.infer_z(torch.as_tensor(s2, device=device), torch.as_tensor(used, device=device))
+    return z, used

@@ -1,0 +1,126 @@
+"""Small shared plumbing: devices, seeding, atomic file writes and checkpoints.
+
+Outputs are written to a temporary file in the same folder and renamed into place, so an interrupted run
+never leaves a half-written dataset, checkpoint or metrics file behind.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+
+def get_device(name: str = "auto") -> torch.device:
+    """'auto' picks CUDA when available, else CPU; 'cpu' or 'cuda' force one."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise RuntimeError("device 'cuda' requested but torch.cuda.is_available() is False")
+    return torch.device(name)
+
+
+def seed_everything(seed: int) -> None:
+    """Seed torch (CPU and CUDA). numpy code takes explicit Generators, never the global RNG."""
+    torch.manual_seed(seed)
+
+
+def _atomic(path: str | os.PathLike, write: Callable[[str], None]) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
+    """Write text to `path` atomically."""
+
+    def w(tmp: str) -> None:
+        with open(tmp, "w") as fh:
+            fh.write(text)
+
+    return _atomic(path, w)
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    if isinstance(obj, (np.floating,)):
+        return float(obj)
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    return obj
+
+
+def write_json(path: str | os.PathLike, obj: Any) -> Path:
+    """Write `obj` (numpy values allowed) as indented, key-sorted JSON, atomically."""
+    return atomic_write_text(path, json.dumps(_jsonable(obj), indent=2, sort_keys=True) + "\n")
+
+
+def read_json(path: str | os.PathLike) -> Any:
+    with open(path) as fh:
+        return json.load(fh)
+
+
+def atomic_savez(path: str | os.PathLike, **arrays: np.ndarray) -> Path:
+    """np.savez_compressed to `path` atomically (the name is kept exactly, no '.npz' appended)."""
+
+    def w(tmp: str) -> None:
+        with open(tmp, "wb") as fh:
+            np.savez_compressed(fh, **arrays)
+
+    return _atomic(path, w)
+
+
+def save_checkpoint(path: str | os.PathLike, state: dict) -> Path:
+    """torch.save a dict of tensors / plain Python values atomically."""
+    return _atomic(path, lambda tmp: torch.save(state, tmp))
+
+
+def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> dict:
+    """torch.load with weights_only=True; a missing or corrupt file raises an error naming it."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: checkpoint not found")
+    try:
+        return torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:  # noqa: BLE001 - re-raised with the file name
+        raise RuntimeError(f"{path}: cannot load checkpoint ({type(e).__name__}: {e})") from e
+
+
+@dataclasses.dataclass
+class RuntimeConfig:
+    """Process settings shared by every stage."""
+
+    threads: int = 0
+    """torch CPU threads (0: torch's default, one per core)"""
+
+    def __post_init__(self) -> None:
+        if self.threads < 0:
+            raise ValueError(f"runtime.threads must be >= 0, got {self.threads}")
+
+
+def setup_torch(cfg: RuntimeConfig) -> None:
+    """Apply the runtime settings to torch."""
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)

@@ -1,0 +1,122 @@
+"""One evaluation protocol for every method: rollouts in any context, per-episode returns, rliable statistics.
+
+A policy is any callable mapping observations [n, 4] float32 to actions [n, 2] in [-1, 1] (FB and TD7
+policies use their mean action). Episodes last 1000 steps; the return is the summed per-step reward, so
+the maximum is 1000. Statistics follow the paper ([1] = Agarwal et al., rliable): the interquartile mean
+with a 95 % stratified bootstrap confidence interval, with fixed reps and random state.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, Sequence
+
+import numpy as np
+
+from cfb_lib import envs
+
+Policy = Callable[[np.ndarray], np.ndarray]
+
+
+@dataclasses.dataclass
+class EnvConfig:
+    """The evaluation reward shared by all stages."""
+
+    reward: str = "dense"
+    """reward of the reach tasks: dense (default), sparse (ExORL's) or linear"""
+    dense_margin: float = envs.DEFAULT_DENSE_MARGIN
+    """gaussian margin (m) of the dense reward"""
+
+    def __post_init__(self) -> None:
+        if self.reward not in envs.REWARDS:
+            raise ValueError(f"env.reward must be one of {envs.REWARDS}, got {self.reward!r}")
+        if self.dense_margin <= 0:
+            raise ValueError(f"env.dense_margin must be positive, got {self.dense_margin}")
+
+
+@dataclasses.dataclass
+class EvalConfig:
+    """Rollouts and statistics of the evaluation protocol."""
+
+    rollouts: int = 10
+    """episodes per (method, seed, context, task), run side by side"""
+    bootstrap_reps: int = 50_000
+    """stratified-bootstrap resamples of the confidence intervals"""
+    bootstrap_seed: int = 0
+    """random state of the bootstrap (fixed, so tables are reproducible byte for byte)"""
+    eval_seed: int = 10_000
+    """first environment seed of evaluation episodes (spawns differ from training data)"""
+
+    def __post_init__(self) -> None:
+        if self.rollouts <= 0 or self.bootstrap_reps <= 0:
+            raise ValueError("evaluation.rollouts and evaluation.bootstrap_reps must be positive")
+
+
+def rollout(policy: Policy, context: str | envs.Context, task: str, episodes: int = 10, seed: int = 0,
+            reward: str = "dense", margin: float = envs.DEFAULT_DENSE_MARGIN,
+            record: bool = False) -> dict[str, np.ndarray]:
+    """Run `episodes` episodes side by side: {"returns": [episodes]}, plus with `record`
+    "obs" [episodes, 1001, 4] and "actions" [episodes, 1000, 2]."""
+    venv = envs.VectorEnv(context, task, n=episodes, seed=seed, reward=reward, margin=margin)
+    obs = venv.reset()
+    total = np.zeros(episodes)
+    seen, acts = [obs], []
+    while True:
+        action = np.clip(np.asarray(policy(obs), dtype=np.float64), -1.0, 1.0)
+        obs, rew, last = venv.step(action)
+        total += rew
+        if record:
+            seen.append(obs)
+            acts.append(action)
+        if last:
+            break
+    out = {"returns": total}
+    if record:
+        out["obs"], out["actions"] = np.stack(seen, axis=1), np.stack(acts, axis=1)
+    return out
+
+
+def evaluate(policy: Policy, context: str | envs.Context, task: str, episodes: int = 10, seed: int = 0,
+             reward: str = "dense", margin: float = envs.DEFAULT_DENSE_MARGIN) -> np.ndarray:
+    """Per-episode returns [episodes] of `policy` on (context, task)."""
+    return rollout(policy, context, task, episodes, seed, reward, margin)["returns"]
+
+
+def return_records(method: str, context: str, task: str, seed: int, returns: Sequence[float]) -> list[dict]:
+    """Rows of a per-episode returns metrics file (one row per episode)."""
+    return [{"method": method, "context": context, "task": task, "seed": int(seed), "episode": i,
+             "return": float(r)} for i, r in enumerate(returns)]
+
+
+def iqm(x: np.ndarray) -> float:
+    """Interquartile mean (25 % trimmed mean over all values), rliable's aggregate_iqm."""
+    from rliable import metrics
+
+    return float(metrics.aggregate_iqm(np.asarray(x, dtype=float).reshape(-1, 1)))
+
+
+def iqm_ci(scores: np.ndarray, reps: int = 50_000, seed: int = 0) -> tuple[float, float, float]:
+    """(IQM, CI low, CI high) of scores [runs] or [runs, tasks] with a 95 % stratified bootstrap (rliable)."""
+    from rliable import library as rly
+    from rliable import metrics
+
+    s = np.asarray(scores, dtype=float)
+    s = s.reshape(-1, 1) if s.ndim == 1 else s
+    point, interval = rly.get_interval_estimates(
+        {"m": s}, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=reps,
+        random_state=np.random.RandomState(seed))
+    return float(point["m"][0]), float(interval["m"][0, 0]), float(interval["m"][1, 0])
+
+
+def probability_of_improvement(x: np.ndarray, y: np.ndarray, reps: int = 50_000,
+                               seed: int = 0) -> tuple[float, float, float]:
+    """P(X > Y) with a 95 % stratified bootstrap CI (rliable); x, y: [runs] or [runs, tasks]."""
+    from rliable import library as rly
+    from rliable import metrics
+
+    x = np.asarray(x, float).reshape(len(x), -1)
+    y = np.asarray(y, float).reshape(len(y), -1)
+    point, interval = rly.get_interval_estimates(
+        {"p": (x, y)}, metrics.probability_of_improvement, reps=reps,
+        random_state=np.random.RandomState(seed))
+    return float(point["p"]), float(interval["p"][0]), float(interval["p"][1])

@@ -1,0 +1,571 @@
+"""Forward-Backward (FB) behaviour foundation model: networks, losses, offline pre-training, task inference.
+
+FB learns, from reward-free transitions, a forward map F(s, a, z), a backward map B(s') and a family of
+policies pi(s, z) such that F(s, a, z)^T B(s') approximates the successor measure of pi_z and pi_z is greedy
+for Q_z(s, a) = F(s, a, z)^T z. Any reward r is then solved zero-shot by z = E[r(s') B(s')] (paper Eq. 3),
+which is what CFB builds on: it only changes the rewards fed to `FBModel.infer_z`.
+
+Architecture and hyper-parameters follow the CFB paper (Appendix B.2, Table 3), which follows the
+zero-shot-rl reference implementation; the defaults of `FBConfig` are the paper's values (the `paper`
+profile). Layer normalisation + Tanh after the first layer of every MLP, ReLU elsewhere.
+
+Training is deterministic given `FBConfig.seed`: all sampling (batches, z, policy noise) draws from one
+torch.Generator whose state is checkpointed, so an interrupted and resumed run ends with exactly the same
+parameters as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import csv
+import dataclasses
+import io
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+import torch.nn.functional as nnf
+from torch import Tensor, nn
+from tqdm.auto import tqdm
+
+from cfb_lib.common import atomic_write_text, get_device, load_checkpoint, save_checkpoint
+from cfb_lib.config import from_dict, to_dict
+
+LOSS_NAMES = ("fb_loss", "ortho_loss", "actor_loss")
+DATA_KEYS = ("observation", "action", "next_observation")
+CHECKPOINT_FORMAT = "cfb_lib.fb.checkpoint/1"
+MODEL_FORMAT = "cfb_lib.fb.model/1"
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Configuration
+# ----------------------------------------------------------------------------------------------------------
+
+
+def _require(ok: bool, name: str, msg: str, value: object) -> None:
+    if not ok:
+        raise ValueError(f"{name} {msg}, got {value!r}")
+
+
+@dataclass
+class FBArch:
+    """Network sizes; defaults are the paper's (Table 3, point-mass maze)."""
+
+    obs_dim: int = 4
+    """observation size (maze: x, y position and velocity)"""
+    action_dim: int = 2
+    """action size (maze: x, y tilt), actions lie in [-1, 1]"""
+    z_dim: int = 100
+    """latent task dimension d (100 for the maze); z lives on the sphere of radius sqrt(d)"""
+    preprocessor_hidden_dim: int = 1024
+    """hidden width of the (s,a), (s,z) and s preprocessors of F and the actor"""
+    preprocessor_hidden_layers: int = 2
+    """hidden layers of each preprocessor"""
+    preprocessor_output_dim: int = 512
+    """embedding size of each preprocessor"""
+    f_hidden_dim: int = 1024
+    """hidden width of each of the two F heads"""
+    f_hidden_layers: int = 2
+    """hidden layers of each F head"""
+    b_hidden_dim: int = 256
+    """hidden width of B"""
+    b_hidden_layers: int = 3
+    """hidden layers of B"""
+    actor_hidden_dim: int = 1024
+    """hidden width of the actor trunk (after its preprocessors)"""
+    actor_hidden_layers: int = 2
+    """hidden layers of the actor trunk"""
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            _require(isinstance(v, int) and not isinstance(v, bool) and v >= 1, f.name, "must be an integer >= 1", v)
+
+
+@dataclass
+class FBConfig:
+    """FB pre-training; defaults are the paper's Table 3 values (the `paper` profile)."""
+
+    arch: FBArch = field(default_factory=FBArch)
+    """network sizes"""
+    lr: float = 1e-4
+    """Adam learning rate of F, B and the actor"""
+    batch_size: int = 512
+    """transitions per update (the paper halves zero-shot-rl's 1024)"""
+    discount: float = 0.99
+    """discount factor gamma (0.99 for the maze)"""
+    tau: float = 0.01
+    """Polyak coefficient of the target F and B: target <- (1 - tau) target + tau online"""
+    ortho_coef: float = 1.0
+    """weight of B's orthonormality loss"""
+    z_mix_ratio: float = 0.5
+    """probability that a training z is B(s) of a batch state instead of uniform on the sphere"""
+    policy_noise: float = 0.2
+    """std of the Gaussian policy-smoothing noise (TD3 style)"""
+    noise_clip: float = 0.3
+    """the smoothing noise is clipped to [-noise_clip, noise_clip]"""
+    num_steps: int = 1_000_000
+    """gradient updates"""
+    inference_labels: int = 10_000
+    """reward-labelled transitions used to infer z at test time (Eq. 3)"""
+    log_every: int = 1_000
+    """append the mean losses since the last log to the learning curve every this many updates"""
+    eval_every: int = 20_000
+    """call eval_fn every this many updates (0: never)"""
+    checkpoint_every: int = 10_000
+    """write a resumable checkpoint every this many updates (0: only at the end)"""
+    bf16: bool = False
+    """run the network forward passes under bfloat16 autocast (losses and optimiser stay in fp32)"""
+    device: str = "auto"
+    """'auto' (CUDA when available), 'cpu' or 'cuda'"""
+    seed: int = 0
+    """seeds the network initialisation and the training generator"""
+
+    def __post_init__(self) -> None:
+        if isinstance(self.arch, dict):
+            self.arch = from_dict(FBArch, self.arch, "arch")
+        _require(isinstance(self.arch, FBArch), "arch", "must be an FBArch", self.arch)
+        _require(self.lr > 0 and math.isfinite(self.lr), "lr", "must be a positive number", self.lr)
+        _require(self.batch_size >= 2, "batch_size", "must be >= 2 (the FB loss uses off-diagonal pairs)", self.batch_size)
+        _require(0.0 <= self.discount < 1.0, "discount", "must be in [0, 1)", self.discount)
+        _require(0.0 < self.tau <= 1.0, "tau", "must be in (0, 1]", self.tau)
+        _require(self.ortho_coef >= 0.0, "ortho_coef", "must be >= 0", self.ortho_coef)
+        _require(0.0 <= self.z_mix_ratio <= 1.0, "z_mix_ratio", "must be in [0, 1]", self.z_mix_ratio)
+        _require(self.policy_noise >= 0.0, "policy_noise", "must be >= 0", self.policy_noise)
+        _require(self.noise_clip >= 0.0, "noise_clip", "must be >= 0", self.noise_clip)
+        _require(self.num_steps >= 1, "num_steps", "must be >= 1", self.num_steps)
+        _require(self.inference_labels >= 1, "inference_labels", "must be >= 1", self.inference_labels)
+        _require(self.log_every >= 1, "log_every", "must be >= 1", self.log_every)
+        _require(self.eval_every >= 0, "eval_every", "must be >= 0", self.eval_every)
+        _require(self.checkpoint_every >= 0, "checkpoint_every", "must be >= 0", self.checkpoint_every)
+        _require(self.device in ("auto", "cpu", "cuda") or self.device.startswith("cuda:"), "device",
+                 "must be 'auto', 'cpu' or 'cuda'", self.device)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Networks
+# ----------------------------------------------------------------------------------------------------------
+
+
+def mlp(in_dim: int, hidden_dim: int, hidden_layers: int, out_dim: int, *, out_relu: bool = False) -> nn.Sequential:
+    """Linear -> LayerNorm -> Tanh, then (hidden_layers - 1) x [Linear -> ReLU], then a Linear output."""
+    layers: list[nn.Module] = [nn.Linear(in_dim, hidden_dim), nn.LayerNorm(hidden_dim), nn.Tanh()]
+    for _ in range(hidden_layers - 1):
+        layers += [nn.Linear(hidden_dim, hidden_dim), nn.ReLU(inplace=True)]
+    layers.append(nn.Linear(hidden_dim, out_dim))
+    if out_relu:  # preprocessor embeddings, as in both public FB implementations
+        layers.append(nn.ReLU(inplace=True))
+    return nn.Sequential(*layers)
+
+
+def _preprocessor(in_dim: int, arch: FBArch) -> nn.Sequential:
+    return mlp(in_dim, arch.preprocessor_hidden_dim, arch.preprocessor_hidden_layers, arch.preprocessor_output_dim,
+               out_relu=True)
+
+
+class ForwardMap(nn.Module):
+    """F(s, a, z): preprocessors P1(s, a), P2(s, z) -> concatenation -> two independent heads."""
+
+    def __init__(self, arch: FBArch):
+        super().__init__()
+        self.pre_sa = _preprocessor(arch.obs_dim + arch.action_dim, arch)
+        self.pre_sz = _preprocessor(arch.obs_dim + arch.z_dim, arch)
+        h = 2 * arch.preprocessor_output_dim
+        self.heads = nn.ModuleList(mlp(h, arch.f_hidden_dim, arch.f_hidden_layers, arch.z_dim) for _ in range(2))
+
+    def forward(self, obs: Tensor, action: Tensor, z: Tensor) -> Tensor:
+        h = torch.cat([self.pre_sa(torch.cat([obs, action], -1)), self.pre_sz(torch.cat([obs, z], -1))], -1)  # [n, 2P]
+        return torch.stack([head(h) for head in self.heads]).float()  # [2, n, d]
+
+
+class BackwardMap(nn.Module):
+    """B(s): MLP, then L2-normalised onto the sphere of radius sqrt(d)."""
+
+    def __init__(self, arch: FBArch):
+        super().__init__()
+        self.net = mlp(arch.obs_dim, arch.b_hidden_dim, arch.b_hidden_layers, arch.z_dim)
+
+    def forward(self, obs: Tensor) -> Tensor:
+        return project_z(self.net(obs).float())  # [n, d]
+
+
+class Actor(nn.Module):
+    """pi(s, z): preprocessors P1(s), P2(s, z) -> concatenation -> trunk -> tanh (deterministic mean action)."""
+
+    def __init__(self, arch: FBArch):
+        super().__init__()
+        self.pre_s = _preprocessor(arch.obs_dim, arch)
+        self.pre_sz = _preprocessor(arch.obs_dim + arch.z_dim, arch)
+        self.trunk = mlp(2 * arch.preprocessor_output_dim, arch.actor_hidden_dim, arch.actor_hidden_layers,
+                         arch.action_dim)
+
+    def forward(self, obs: Tensor, z: Tensor) -> Tensor:
+        h = torch.cat([self.pre_s(obs), self.pre_sz(torch.cat([obs, z], -1))], -1)  # [n, 2P]
+        return torch.tanh(self.trunk(h).float())  # [n, action_dim]
+
+
+def project_z(z: Tensor) -> Tensor:
+    """Rescale the rows of z onto the sphere of radius sqrt(d)."""
+    return math.sqrt(z.shape[-1]) * nnf.normalize(z, dim=-1)
+
+
+class FBModel(nn.Module):
+    """The pre-trained FB model: forward map, backward map, actor; task inference and acting."""
+
+    def __init__(self, arch: FBArch | None = None):
+        super().__init__()
+        self.arch = arch or FBArch()
+        self.forward_map = ForwardMap(self.arch)
+        self.backward_map = BackwardMap(self.arch)
+        self.actor = Actor(self.arch)
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.parameters()).device
+
+    def _tensor(self, x) -> Tensor:
+        return torch.as_tensor(x, dtype=torch.float32, device=self.device)
+
+    @torch.no_grad()
+    def infer_z(self, next_obs: Tensor, rewards: Tensor, batch_size: int = 4096) -> Tensor:
+        """Eq. 3: z = sqrt(d) * normalize(mean_k r_k B(s'_k)); next_obs [K, obs_dim], rewards [K] -> [d]."""
+        next_obs, rewards = self._tensor(next_obs), self._tensor(rewards).reshape(-1)
+        if next_obs.ndim != 2 or next_obs.shape[0] != rewards.shape[0] or rewards.shape[0] == 0:
+            raise ValueError(f"infer_z: need next_obs [K, obs_dim] and rewards [K] with K >= 1, got "
+                             f"{tuple(next_obs.shape)} and {tuple(rewards.shape)}")
+        z = torch.zeros(self.arch.z_dim, device=self.device)  # [d]
+        for i in range(0, rewards.shape[0], batch_size):
+            z += rewards[i:i + batch_size] @ self.backward_map(next_obs[i:i + batch_size])  # [k] @ [k, d] -> [d]
+        return project_z(z / rewards.shape[0])
+
+    @torch.no_grad()
+    def infer_z_goal(self, goal_obs: Tensor) -> Tensor:
+        """Goal-reaching task: z = B(goal) (already on the sphere); goal_obs [obs_dim] -> [d]."""
+        return self.backward_map(self._tensor(goal_obs).reshape(1, -1))[0]
+
+    @torch.no_grad()
+    def act(self, obs: Tensor, z: Tensor) -> Tensor:
+        """Mean action of pi_z (no noise); obs [n, obs_dim], z [d] or [n, d] -> [n, action_dim]."""
+        obs, z = self._tensor(obs), self._tensor(z)
+        if z.ndim == 1:
+            z = z.expand(obs.shape[0], -1)  # [n, d]
+        return self.actor(obs, z)
+
+
+def make_policy(model: FBModel, z: Tensor) -> Callable[[np.ndarray], np.ndarray]:
+    """numpy policy for the evaluation code: obs [n, obs_dim] (or [obs_dim]) float32 -> actions [n, action_dim]."""
+    z = torch.as_tensor(z, dtype=torch.float32, device=model.device).reshape(-1)
+
+    def policy(obs: np.ndarray) -> np.ndarray:
+        obs = np.asarray(obs, dtype=np.float32)
+        single = obs.ndim == 1
+        action = model.act(obs.reshape(1, -1) if single else obs, z).cpu().numpy()
+        return action[0] if single else action
+
+    return policy
+
+
+def save_model(model: FBModel, path) -> Path:
+    """Save the final weights with the architecture as a plain dict (atomic)."""
+    return save_checkpoint(path, {"format": MODEL_FORMAT, "arch": dataclasses.asdict(model.arch),
+                                  "state_dict": model.state_dict()})
+
+
+def load_model(path, map_location: str | torch.device = "cpu") -> FBModel:
+    """Rebuild an FBModel from `save_model` output (torch.load with weights_only=True)."""
+    state = load_checkpoint(path, map_location=map_location)
+    if not isinstance(state, dict) or state.get("format") != MODEL_FORMAT:
+        raise ValueError(f"{path}: not an FB model file (expected format {MODEL_FORMAT!r})")
+    model = FBModel(from_dict(FBArch, state["arch"], "arch"))
+    model.load_state_dict(state["state_dict"])
+    return model.to(map_location)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Losses and sampling (pure functions)
+# ----------------------------------------------------------------------------------------------------------
+
+
+def fb_measure_loss(M: Tensor, target_M: Tensor, discount: float | Tensor) -> Tensor:
+    """sum_k [0.5 mean_{i!=j} (M_k[i,j] - gamma target_M[i,j])^2 - mean_i M_k[i,i]]; M [K, n, n], target [n, n].
+
+    M_k[i,j] = F_k(s_i, a_i, z_i) . B(s'_j); the diagonal is the transition actually observed, the off-diagonal
+    pairs sample the state distribution rho. `discount` is a float or per-transition [n] (rows).
+    """
+    n = M.shape[-1]
+    if isinstance(discount, Tensor) and discount.ndim == 1:
+        discount = discount.unsqueeze(-1)  # [n, 1]
+    eye = torch.eye(n, dtype=torch.bool, device=M.device)
+    diff = M - discount * target_M  # [K, n, n]
+    off_diag = diff.square().masked_fill(eye, 0.0).sum(dim=(-2, -1)) / (n * (n - 1))  # [K]
+    diag = M.diagonal(dim1=-2, dim2=-1).mean(-1)  # [K]
+    return (0.5 * off_diag - diag).sum()
+
+
+def ortho_loss(B: Tensor) -> Tensor:
+    """Orthonormality of B on a batch: C = B B^T, mean_{i!=j} C_ij^2 - 2 mean_i C_ii; B [n, d]."""
+    n = B.shape[0]
+    C = B @ B.T  # [n, n]
+    eye = torch.eye(n, dtype=torch.bool, device=B.device)
+    return C.square().masked_fill(eye, 0.0).sum() / (n * (n - 1)) - 2.0 * C.diagonal().mean()
+
+
+def actor_loss(F_out: Tensor, z: Tensor) -> Tensor:
+    """-mean_i min_k F_k(s_i, a_i, z_i)^T z_i; F_out [K, n, d], z [n, d]."""
+    return -(F_out * z).sum(-1).amin(dim=0).mean()
+
+
+def smooth_action(mean: Tensor, noise: Tensor, clip: float) -> Tensor:
+    """mean + clip(noise), clamped to [-1, 1] with a straight-through gradient to the mean."""
+    a = mean + noise.clamp(-clip, clip)
+    return a + (a.clamp(-1.0, 1.0) - a).detach()
+
+
+def sample_sphere(n: int, d: int, generator: torch.Generator) -> Tensor:
+    """n vectors uniform on the sphere of radius sqrt(d): [n, d]."""
+    return project_z(torch.randn(n, d, generator=generator, device=generator.device))
+
+
+def sample_train_z(backward_map: nn.Module, obs: Tensor, mix_ratio: float, generator: torch.Generator) -> Tensor:
+    """Training z per batch element: B(s) of a permuted batch state with prob mix_ratio, else uniform; [n, d]."""
+    n = obs.shape[0]
+    perm = torch.randperm(n, generator=generator, device=generator.device)  # [n]
+    with torch.no_grad():
+        z_b = project_z(backward_map(obs[perm]))  # [n, d]
+    z = sample_sphere(n, z_b.shape[-1], generator)  # [n, d]
+    use_b = torch.rand(n, generator=generator, device=generator.device) < mix_ratio  # [n]
+    return torch.where(use_b.unsqueeze(-1), z_b, z)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Agent: one update = FB step -> actor step -> Polyak
+# ----------------------------------------------------------------------------------------------------------
+
+
+class FBAgent:
+    """FBModel plus target networks and optimisers; `update` is one training step."""
+
+    def __init__(self, cfg: FBConfig, device: torch.device | str = "cpu"):
+        self.cfg = cfg
+        self.device = torch.device(device)
+        with torch.random.fork_rng(devices=[]):  # deterministic init, global RNG untouched
+            torch.manual_seed(cfg.seed)
+            self.model = FBModel(cfg.arch)
+        self.model.to(self.device)
+        self.target_forward = copy.deepcopy(self.model.forward_map).requires_grad_(False)
+        self.target_backward = copy.deepcopy(self.model.backward_map).requires_grad_(False)
+        fb_params = [*self.model.forward_map.parameters(), *self.model.backward_map.parameters()]
+        fused = self.device.type in ("cpu", "cuda")
+        self.fb_opt = torch.optim.Adam(fb_params, lr=cfg.lr, fused=fused)
+        self.actor_opt = torch.optim.Adam(self.model.actor.parameters(), lr=cfg.lr, fused=fused)
+        self._online = fb_params
+        self._target = [*self.target_forward.parameters(), *self.target_backward.parameters()]
+
+    def _autocast(self):
+        if not self.cfg.bf16:
+            return contextlib.nullcontext()
+        return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16)
+
+    def update(self, obs: Tensor, action: Tensor, next_obs: Tensor, generator: torch.Generator) -> Tensor:
+        """One training step on a batch; returns the detached losses [fb_loss, ortho_loss, actor_loss]."""
+        cfg, F, B, pi = self.cfg, self.model.forward_map, self.model.backward_map, self.model.actor
+        n, act_dim = action.shape
+
+        # z sampling and targets (no gradients). Each network call gets its own autocast region so that
+        # autocast's weight cache never serves weights from before an optimiser step.
+        with torch.no_grad():
+            with self._autocast():
+                z = sample_train_z(B, obs, cfg.z_mix_ratio, generator)  # [n, d]
+                next_mean = pi(next_obs, z)  # [n, a]
+            noise = cfg.policy_noise * torch.randn(n, act_dim, generator=generator, device=generator.device)
+            next_action = smooth_action(next_mean, noise, cfg.noise_clip)  # [n, a]
+            with self._autocast():
+                target_F = self.target_forward(next_obs, next_action, z)  # [2, n, d]
+                target_B = self.target_backward(next_obs)  # [n, d]
+            target_M = (target_F @ target_B.T).amin(dim=0)  # [n, n]
+
+        # FB update: measure loss + orthonormality, one Adam step on F and B. B(s') is computed once.
+        with self._autocast():
+            F_out = F(obs, action, z)  # [2, n, d]
+            B_next = B(next_obs)  # [n, d]
+        M = F_out @ B_next.T  # [2, n, n]
+        fb = fb_measure_loss(M, target_M, cfg.discount)
+        ortho = ortho_loss(B_next)
+        self.fb_opt.zero_grad(set_to_none=True)
+        (fb + cfg.ortho_coef * ortho).backward()
+        self.fb_opt.step()
+
+        # Actor update with the just-updated F, frozen: gradients only flow through the action.
+        noise = cfg.policy_noise * torch.randn(n, act_dim, generator=generator, device=generator.device)
+        F.requires_grad_(False)
+        try:
+            with self._autocast():
+                mean = pi(obs, z)  # [n, a]
+                F_pi = F(obs, smooth_action(mean, noise, cfg.noise_clip), z)  # [2, n, d]
+            loss_pi = actor_loss(F_pi, z)
+            self.actor_opt.zero_grad(set_to_none=True)
+            loss_pi.backward()
+            self.actor_opt.step()
+        finally:
+            F.requires_grad_(True)
+
+        # Polyak update of the target F and B: target <- target + tau (online - target).
+        with torch.no_grad():
+            torch._foreach_lerp_(self._target, self._online, cfg.tau)
+        return torch.stack([fb.detach(), ortho.detach(), loss_pi.detach()])
+
+    def state_dict(self) -> dict:
+        return {"model": self.model.state_dict(), "target_forward": self.target_forward.state_dict(),
+                "target_backward": self.target_backward.state_dict(), "fb_opt": self.fb_opt.state_dict(),
+                "actor_opt": self.actor_opt.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.model.load_state_dict(state["model"])
+        self.target_forward.load_state_dict(state["target_forward"])
+        self.target_backward.load_state_dict(state["target_backward"])
+        self.fb_opt.load_state_dict(state["fb_opt"])
+        self.actor_opt.load_state_dict(state["actor_opt"])
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Training loop
+# ----------------------------------------------------------------------------------------------------------
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def _config_diff(saved: dict, cfg: FBConfig) -> list[str]:
+    a, b = _flat(saved), _flat(to_dict(cfg))
+    return [f"{k}: checkpoint {a.get(k, '<missing>')!r} != config {b.get(k, '<missing>')!r}"
+            for k in sorted(set(a) | set(b)) if a.get(k, "<missing>") != b.get(k, "<missing>")]
+
+
+def write_curve(path, curve: list[dict]) -> Path:
+    """Learning curve as CSV (step, losses, then eval columns in first-seen order), atomically."""
+    cols = ["step", *LOSS_NAMES]
+    for row in curve:
+        cols += [k for k in row if k not in cols]
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=cols, restval="", lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(curve)
+    return atomic_write_text(path, buf.getvalue())
+
+
+def _dataset(cfg: FBConfig, data: dict, device: torch.device) -> dict[str, Tensor]:
+    dims = {"observation": cfg.arch.obs_dim, "action": cfg.arch.action_dim, "next_observation": cfg.arch.obs_dim}
+    out, n = {}, None
+    for key in DATA_KEYS:
+        if key not in data:
+            raise KeyError(f"dataset has no {key!r} array (keys: {sorted(data)})")
+        arr = np.asarray(data[key], dtype=np.float32)
+        if arr.ndim != 2 or arr.shape[1] != dims[key] or arr.shape[0] == 0 or (n is not None and arr.shape[0] != n):
+            raise ValueError(f"dataset {key!r} has shape {arr.shape}, expected [N, {dims[key]}] with the same N >= 1")
+        if not np.isfinite(arr).all():
+            raise ValueError(f"dataset {key!r} holds {int((~np.isfinite(arr)).any(1).sum())} rows with NaN or inf")
+        n = arr.shape[0]
+        out[key] = torch.as_tensor(arr, device=device)
+    return out
+
+
+def train(cfg: FBConfig, data: dict[str, np.ndarray], out_dir, *, eval_fn: Callable[[FBModel, int], dict] | None = None,
+          progress: bool = True, stop_after: int | None = None) -> FBModel:
+    """Offline FB pre-training on `data` (observation, action, next_observation); resumes from out_dir/checkpoint.pt.
+
+    Writes out_dir/curve.csv (every log_every and eval_every updates), out_dir/checkpoint.pt (every
+    checkpoint_every updates and at the end) and out_dir/model.pt (when num_steps are done). `eval_fn(model,
+    step) -> {name: value}` is called every eval_every updates. `stop_after=k` stops once k updates are done
+    (counted from the start of training, not of this call), after writing a checkpoint.
+    """
+    out_dir = Path(out_dir)
+    device = get_device(cfg.device)
+    ds = _dataset(cfg, data, device)
+    n_data = ds["observation"].shape[0]
+    agent = FBAgent(cfg, device)
+    gen = torch.Generator(device=device)
+    gen.manual_seed(cfg.seed)
+    step, curve = 0, []
+    loss_sum = torch.zeros(len(LOSS_NAMES), device=device)  # sums since the last log
+    loss_count = 0
+
+    ckpt_path = out_dir / "checkpoint.pt"
+    if ckpt_path.exists():
+        state = load_checkpoint(ckpt_path, map_location="cpu")
+        if state.get("format") != CHECKPOINT_FORMAT:
+            raise ValueError(f"{ckpt_path}: not an FB checkpoint (expected format {CHECKPOINT_FORMAT!r})")
+        diff = _config_diff(state["config"], cfg)
+        if diff:
+            raise ValueError(f"{ckpt_path} was written with a different config; delete it to start afresh. "
+                             f"Differences: {'; '.join(diff)}")
+        agent.load_state_dict(state["agent"])
+        gen.set_state(state["generator"])
+        step, curve = state["step"], list(state["curve"])
+        loss_sum.copy_(state["loss_sum"])
+        loss_count = state["loss_count"]
+
+    def checkpoint() -> None:
+        save_checkpoint(ckpt_path, {"format": CHECKPOINT_FORMAT, "config": to_dict(cfg), "step": step,
+                                    "agent": agent.state_dict(), "generator": gen.get_state(), "curve": curve,
+                                    "loss_sum": loss_sum.cpu(), "loss_count": loss_count})
+
+    # Non-finite losses are tracked on the device (first bad step per loss) and checked at log time.
+    bad_step = torch.full((len(LOSS_NAMES),), -1, dtype=torch.long, device=device)
+    bad_value = torch.zeros(len(LOSS_NAMES), device=device)
+
+    def check_finite() -> None:
+        steps = bad_step.tolist()
+        if max(steps) >= 0:
+            values = bad_value.tolist()
+            what = ", ".join(f"{name} = {values[i]} at step {steps[i]}"
+                             for i, name in enumerate(LOSS_NAMES) if steps[i] >= 0)
+            raise FloatingPointError(f"FB training diverged: non-finite loss ({what}); lower lr or check the data")
+
+    end = cfg.num_steps if stop_after is None else min(cfg.num_steps, stop_after)
+    bar = tqdm(total=cfg.num_steps, initial=step, disable=not progress, desc="FB", dynamic_ncols=True)
+    model = agent.model
+    while step < end:
+        idx = torch.randint(n_data, (cfg.batch_size,), generator=gen, device=device)  # [batch]
+        losses = agent.update(ds["observation"][idx], ds["action"][idx], ds["next_observation"][idx], gen)
+        step += 1
+        new_bad = ~torch.isfinite(losses) & (bad_step < 0)
+        bad_step.masked_fill_(new_bad, step)
+        bad_value.copy_(torch.where(new_bad, losses, bad_value))
+        loss_sum += losses
+        loss_count += 1
+        bar.update(1)
+
+        row = {}
+        if step % cfg.log_every == 0 or step == cfg.num_steps:
+            check_finite()
+            row.update(zip(LOSS_NAMES, (loss_sum / loss_count).tolist()))
+            loss_sum.zero_()
+            loss_count = 0
+            bar.set_postfix({k[:-5]: f"{v:.3g}" for k, v in row.items()})
+        if eval_fn is not None and cfg.eval_every and step % cfg.eval_every == 0:
+            with torch.no_grad():
+                row.update({k: float(v) for k, v in eval_fn(model, step).items()})
+        if row:
+            curve.append({"step": step, **row})
+            write_curve(out_dir / "curve.csv", curve)
+        if (cfg.checkpoint_every and step % cfg.checkpoint_every == 0) or step == end:
+            check_finite()
+            checkpoint()
+    bar.close()
+
+    if step >= cfg.num_steps:
+        if not (out_dir / "curve.csv").exists():
+            write_curve(out_dir / "curve.csv", curve)
+        save_model(model, out_dir / "model.pt")
+    return model

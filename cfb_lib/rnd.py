@@ -1,0 +1,208 @@
+"""URLB's RND exploration agent (reward-free): a DDPG learner driven by Random Network Distillation.
+
+The actor and critic are URLB's state-based DDPG networks; the intrinsic reward is the prediction error
+of a trained predictor against a frozen random target network, both fed running-normalised observations
+(BatchNorm without affine parameters, clamped to +-5), divided by the running std of that error. Sizes,
+rates and the update ratio are parameters; the defaults are URLB's values (the `paper` profile).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+@dataclasses.dataclass
+class RNDConfig:
+    """URLB's RND + DDPG hyperparameters (defaults = URLB, the `paper` profile)."""
+
+    hidden: int = 1024
+    """width of the DDPG actor and critic"""
+    rnd_hidden: int = 1024
+    """width of the RND predictor and target networks"""
+    rnd_rep_dim: int = 512
+    """output size of the RND predictor and target"""
+    lr: float = 1e-4
+    """Adam learning rate of actor, critic and RND predictor"""
+    critic_tau: float = 0.01
+    """Polyak rate of the critic target"""
+    batch_size: int = 1024
+    """replay batch per update"""
+    nstep: int = 3
+    """n-step return horizon"""
+    discount: float = 0.99
+    """discount of the intrinsic return"""
+    update_every: int = 2
+    """environment transitions collected per agent update (URLB: one update every 2 steps)"""
+    seed_steps: int = 4000
+    """first transitions taken with uniform random actions"""
+    replay_size: int = 1_000_000
+    """updates sample from the most recent `replay_size` transitions"""
+    stddev: float = 0.2
+    """std of the exploration / target-smoothing noise of the actor"""
+    stddev_clip: float = 0.3
+    """clip of the target-smoothing noise"""
+    rnd_scale: float = 1.0
+    """scale of the intrinsic reward"""
+    obs_clip: float = 5.0
+    """clamp of the normalised observations fed to RND"""
+
+    def __post_init__(self) -> None:
+        for name in ("hidden", "rnd_hidden", "rnd_rep_dim", "batch_size", "nstep", "update_every", "replay_size"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"RNDConfig.{name} must be positive, got {getattr(self, name)}")
+        if not 0 < self.discount <= 1:
+            raise ValueError(f"RNDConfig.discount must be in (0, 1], got {self.discount}")
+        if self.seed_steps < 0:
+            raise ValueError(f"RNDConfig.seed_steps must be >= 0, got {self.seed_steps}")
+
+
+def _init(m: nn.Module) -> None:
+    if isinstance(m, nn.Linear):  # URLB: orthogonal weights, zero bias
+        nn.init.orthogonal_(m.weight.data)
+        nn.init.zeros_(m.bias.data)
+
+
+class Actor(nn.Module):
+    """obs -> [Linear, LayerNorm, Tanh] -> [Linear, ReLU] -> Linear -> tanh: the mean action."""
+
+    def __init__(self, obs_dim: int, action_dim: int, hidden: int):
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Linear(obs_dim, hidden), nn.LayerNorm(hidden), nn.Tanh(),
+            nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, action_dim),
+        )
+        self.apply(_init)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.net(obs))  # [n, action_dim]
+
+
+class Critic(nn.Module):
+    """(obs, action) -> [Linear, LayerNorm, Tanh] trunk -> twin heads [Linear, ReLU, Linear]."""
+
+    def __init__(self, obs_dim: int, action_dim: int, hidden: int):
+        super().__init__()
+        self.trunk = nn.Sequential(nn.Linear(obs_dim + action_dim, hidden), nn.LayerNorm(hidden), nn.Tanh())
+        self.q1 = nn.Sequential(nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, 1))
+        self.q2 = nn.Sequential(nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, 1))
+        self.apply(_init)
+
+    def forward(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        h = self.trunk(torch.cat([obs, action], -1))
+        return self.q1(h), self.q2(h)  # [n, 1] each
+
+
+class RND(nn.Module):
+    """Predictor and frozen target on BatchNorm-normalised, clamped observations."""
+
+    def __init__(self, obs_dim: int, hidden: int, rep_dim: int, obs_clip: float):
+        super().__init__()
+        self.obs_clip = obs_clip
+        self.normalize = nn.BatchNorm1d(obs_dim, affine=False)
+
+        def mlp() -> nn.Sequential:
+            return nn.Sequential(nn.Linear(obs_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
+                                 nn.Linear(hidden, rep_dim))
+
+        self.predictor, self.target = mlp(), mlp()
+        for p in self.target.parameters():
+            p.requires_grad_(False)
+        self.apply(_init)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """Prediction error per row [n, 1] (updates the running normalisation in train mode)."""
+        x = torch.clamp(self.normalize(obs), -self.obs_clip, self.obs_clip)
+        return torch.square(self.target(x) - self.predictor(x)).mean(-1, keepdim=True)
+
+
+class RunningStd:
+    """Running mean/variance of a stream of batches (Chan et al. parallel update), as URLB's RMS."""
+
+    def __init__(self, device: torch.device):
+        self.mean = torch.zeros(1, device=device)
+        self.var = torch.ones(1, device=device)
+        self.count = 1e-4
+
+    def update(self, x: torch.Tensor) -> torch.Tensor:
+        bs = x.shape[0]
+        delta = x.mean(0) - self.mean
+        tot = self.count + bs
+        new_mean = self.mean + delta * bs / tot
+        m2 = self.var * self.count + x.var(0, unbiased=False) * bs + delta.square() * self.count * bs / tot
+        self.mean, self.var, self.count = new_mean, m2 / tot, tot
+        return self.var.sqrt()
+
+
+class RNDAgent:
+    """RND-driven DDPG: `act` for collection, `update` on a replay batch."""
+
+    def __init__(self, cfg: RNDConfig, obs_dim: int, action_dim: int, device: torch.device, seed: int):
+        self.cfg, self.device, self.action_dim = cfg, device, action_dim
+        torch.manual_seed(seed)
+        self.gen = torch.Generator(device=device).manual_seed(seed)
+        self.actor = Actor(obs_dim, action_dim, cfg.hidden).to(device)
+        self.critic = Critic(obs_dim, action_dim, cfg.hidden).to(device)
+        self.critic_target = Critic(obs_dim, action_dim, cfg.hidden).to(device)
+        self.critic_target.load_state_dict(self.critic.state_dict())
+        self.rnd = RND(obs_dim, cfg.rnd_hidden, cfg.rnd_rep_dim, cfg.obs_clip).to(device)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr)
+        self.rnd_opt = torch.optim.Adam(self.rnd.predictor.parameters(), lr=cfg.lr)
+        self.intr_std = RunningStd(device)
+
+    def _noisy(self, mean: torch.Tensor, clip: float | None) -> torch.Tensor:
+        noise = torch.randn(mean.shape, generator=self.gen, device=mean.device) * self.cfg.stddev
+        if clip is not None:
+            noise = noise.clamp(-clip, clip)
+        return (mean + noise).clamp(-1 + 1e-6, 1 - 1e-6)
+
+    @torch.no_grad()
+    def act(self, obs: torch.Tensor, random: bool = False) -> torch.Tensor:
+        """Exploration actions [n, action_dim] for observations [n, obs_dim]: uniform or actor + noise."""
+        if random:
+            return torch.rand((obs.shape[0], self.action_dim), generator=self.gen, device=self.device) * 2 - 1
+        return self._noisy(self.actor(obs), clip=None)
+
+    def update(self, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor,
+               discount: torch.Tensor) -> dict[str, torch.Tensor]:
+        """One update of RND predictor, critic and actor on a batch; `discount` is gamma^n per row [n, 1]."""
+        # RND predictor on the batch observations; intrinsic reward of reaching next_obs (as URLB).
+        rnd_loss = self.rnd(obs).mean()
+        self.rnd_opt.zero_grad(set_to_none=True)
+        rnd_loss.backward()
+        self.rnd_opt.step()
+        with torch.no_grad():
+            err = self.rnd(next_obs)  # [n, 1]
+            reward = self.cfg.rnd_scale * err / (self.intr_std.update(err) + 1e-8)
+            next_action = self._noisy(self.actor(next_obs), clip=self.cfg.stddev_clip)
+            tq1, tq2 = self.critic_target(next_obs, next_action)
+            target_q = reward + discount * torch.min(tq1, tq2)
+        q1, q2 = self.critic(obs, action)
+        critic_loss = F.mse_loss(q1, target_q) + F.mse_loss(q2, target_q)
+        self.critic_opt.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self.critic_opt.step()
+        # Actor: maximise min(Q1, Q2) at a noisy (clipped) action; gradient flows through the mean.
+        mean = self.actor(obs)
+        noise = (torch.randn(mean.shape, generator=self.gen, device=mean.device) * self.cfg.stddev).clamp(
+            -self.cfg.stddev_clip, self.cfg.stddev_clip)
+        a = (mean + noise).clamp(-1 + 1e-6, 1 - 1e-6)
+        a = mean + (a - mean).detach()  # straight-through clamp, as a truncated normal sample
+        aq1, aq2 = self.critic(obs, a)
+        actor_loss = -torch.min(aq1, aq2).mean()
+        self.actor_opt.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        self.actor_opt.step()
+        with torch.no_grad():
+            for p, tp in zip(self.critic.parameters(), self.critic_target.parameters()):
+                tp.lerp_(p, self.cfg.critic_tau)
+        return {"rnd_loss": rnd_loss.detach(), "critic_loss": critic_loss.detach(),
+                "actor_loss": actor_loss.detach(), "intr_reward": reward.mean()}
+
+    def nstep_discount(self) -> float:
+        return math.pow(self.cfg.discount, self.cfg.nstep)

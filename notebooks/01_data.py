@@ -1,0 +1,178 @@
+# ---
+# jupyter:
+#   jupytext:
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+# ---
+
+# %% [markdown]
+# # 1. The maze, its contexts, and the exploration datasets
+#
+# This notebook is the `data` stage of the pipeline (`dvc repro data`). It
+#
+# 1. builds the four maze contexts of the paper (Figure 2): the unmodified ExORL point-mass maze (`train`)
+#    and three test contexts whose obstacles change the dynamics;
+# 2. calibrates the reward and the contexts with two scripted controllers (a shortest-path planner and a
+#    straight-line controller that ignores obstacles);
+# 3. collects a reward-free exploration dataset in every context with URLB's RND agent, draws the
+#    dynamics-inference sub-samples and measures state coverage;
+# 4. draws Figure 3 (state occupancy of every dataset) and writes `metrics/data.json`.
+#
+# All logic lives in `cfb_lib` (`envs`, `planner`, `rnd`, `data`, `plots`); this notebook tells the story.
+
+# %% tags=["parameters"]
+# Sections of params.yaml, injected by `python -m cfb_lib.run_notebook`; None reads params.yaml.
+runtime = None
+contexts = None
+env = None
+data = None
+progress = True  # tqdm progress bars
+
+# %%
+import time
+
+import matplotlib.pyplot as plt
+import numpy as np
+import pandas as pd
+
+from cfb_lib import common, config, data as data_lib, envs, plots
+from cfb_lib.evaluation import EnvConfig
+from cfb_lib.planner import calibration_table
+
+P = config.fill(runtime=runtime, contexts=contexts, env=env, data=data)
+common.setup_torch(config.from_dict(common.RuntimeConfig, P["runtime"], "runtime"))
+CONTEXTS = envs.load_contexts({"contexts": P["contexts"]})
+ENV = config.from_dict(EnvConfig, P["env"], "env")
+CFG = config.from_dict(data_lib.DataConfig, P["data"], "data")
+TEST = [c for c in CONTEXTS.values() if c.name != "train"]
+DATA_DIR, CACHE_DIR = "data/datasets", "data/cache"
+pd.DataFrame(envs.contexts_table(CONTEXTS.values()))
+
+# %% [markdown]
+# ## The maze and its contexts (Figure 2)
+#
+# A 0.6 m × 0.6 m arena with a "+" cross (arm half-length 0.18 m) that leaves four doorways; a ball of
+# radius 1 cm and mass 0.3 kg on two slide joints (±0.29 m, damping 1) driven by motors of gear 0.1, so a
+# full control of 1 gives a terminal speed of 0.1 m/s. One control step is 0.02 s and an episode has
+# 1000 steps. The ball spawns uniformly in the top-left square [−0.29, −0.15] × [0.15, 0.29] (blue) at
+# rest. Each test context adds obstacles (red) between the spawn and its task's target (star).
+
+# %%
+fig, axes = plt.subplots(1, len(CONTEXTS), figsize=(2.3 * len(CONTEXTS), 2.5))
+for ax, ctx in zip(np.atleast_1d(axes), CONTEXTS.values()):
+    plots.draw_maze(ax, ctx, ctx.task, title=plots.context_title(ctx.name) + (f"\n{ctx.task}" if ctx.task else "\nall tasks"))
+fig.tight_layout()
+plots.savefig(fig, "fig2_contexts")
+plt.show()
+
+# %% [markdown]
+# ## Rewards
+#
+# Every reward is a function of the next state s' = (x, y, ·) and the action u, multiplied by ExORL's
+# small-control factor c(u) = (mean_i(1 − u_i²) + 4) / 5 ∈ [0.8, 1]. With d = ‖(x, y) − target‖:
+#
+# * **sparse** (ExORL exactly): r = tolerance(d; bounds = (0, 0.015), margin = 0.015, gaussian) · c(u),
+#   i.e. 1 inside 1.5 cm and exp(log(0.1)·((d − 0.015)/0.015)²) beyond.
+# * **dense** (default, the paper's "dense" reward): the same tolerance with a wider margin m
+#   (`env.dense_margin`, 0.05 m): r = exp(log(0.1)·((d − 0.015)/m)²) · c(u) for d > 0.015.
+# * **linear** (the paper's words read literally): r = clip(1 − d / D, 0, 1) · c(u), D = 0.849 m the
+#   arena diagonal.
+#
+# The calibration below rolls out a shortest-path planner (occupancy grid of the free space, walls
+# inflated by the ball radius plus a margin, waypoint follower) and a straight-line controller that
+# ignores obstacles, `data.calibration_episodes` spawns each (20 by default), for every context and task.
+
+# %%
+t0 = time.perf_counter()
+calib = pd.DataFrame(calibration_table(CONTEXTS, episodes=CFG.calibration_episodes, seed=0, margin=ENV.dense_margin))
+calib_seconds = time.perf_counter() - t0
+calib.round(1)
+
+# %%
+r = ENV.reward
+own = calib[calib.context_task].copy()
+own["straight / planner"] = own[f"straight_{r}"] / own[f"planner_{r}"]
+own["straight loses >= half"] = own["straight / planner"] <= 0.5
+own[["context", "task", f"planner_{r}", f"straight_{r}", "straight / planner", "straight loses >= half"]].round(3)
+
+# %% [markdown]
+# Under the default reward the straight-line controller must lose at least half of the planner's return
+# in every test context; otherwise the context would not really change what a policy has to do. Under the
+# `linear` reward a mass stuck a few centimetres from the target still earns most of the maximum, so
+# `top_left` would test nothing there (see `docs/deviations.md`).
+
+# %%
+if not own["straight loses >= half"].all():
+    raise AssertionError(f"a test context is not a real change of dynamics under the {r} reward:\n{own}")
+
+# %% [markdown]
+# ## Exploration datasets
+#
+# An RND agent (URLB's DDPG + Random Network Distillation, reward-free) explores each context with
+# `data.n_envs` environments stepped side by side. The train dataset can instead be ExORL's own RND buffer
+# (`data.exorl_dir`), when it is on disk. Finished collections are cached, so an interrupted stage
+# resumes with the contexts still missing.
+
+# %%
+datasets, seconds = {}, {}
+for ctx in CONTEXTS.values():
+    t0 = time.perf_counter()
+    if ctx.name == "train" and CFG.exorl_dir:
+        ds = data_lib.load_exorl(CFG.exorl_dir)
+    else:
+        steps = CFG.train_steps if ctx.name == "train" else CFG.test_steps
+        ds = data_lib.collect_cached(ctx, steps, CFG, CACHE_DIR, progress=progress)
+    data_lib.save_dataset(f"{DATA_DIR}/{ctx.name}.npz", ds)
+    datasets[ctx.name] = ds
+    seconds[ctx.name] = ds.meta.get("seconds", time.perf_counter() - t0)
+    if ctx.name != "train":
+        inf = data_lib.subsample(ds, CFG.inference_size, CFG.seed)
+        data_lib.save_dataset(f"{DATA_DIR}/{ctx.name}_inference.npz", inf)
+pd.DataFrame({"transitions": {k: len(v) for k, v in datasets.items()}, "collection seconds": seconds})
+
+# %% [markdown]
+# ## Coverage
+#
+# The fraction of reachable free-space cells (2 cm grid, cells connected to the spawn area) that a
+# dataset visits, for RND and for uniform-random actions on the same budget.
+
+# %%
+cov = {}
+for name, ds in datasets.items():
+    ctx = CONTEXTS[name]
+    row = {"rnd": data_lib.coverage(ds, ctx, CFG.coverage_cell)}
+    budget = len(ds) if CFG.random_baseline_steps < 0 else CFG.random_baseline_steps
+    if budget > 0:
+        rand = data_lib.collect_cached(ctx, budget, CFG, CACHE_DIR, agent="random", progress=progress)
+        row["random"] = data_lib.coverage(rand, ctx, CFG.coverage_cell)
+    cov[name] = row
+coverage = pd.DataFrame(cov).T
+coverage.round(3)
+
+# %% [markdown]
+# ## State occupancy of the datasets (Figure 3)
+
+# %%
+fig, axes = plt.subplots(1, len(datasets), figsize=(2.3 * len(datasets) + 0.6, 2.5))
+for ax, (name, ds) in zip(np.atleast_1d(axes), datasets.items()):
+    im = plots.heatmap(ax, data_lib.occupancy(ds.next_observation[:, :2], 0.01), 0.01)
+    plots.draw_maze(ax, CONTEXTS[name], spawn=False, title=f"{plots.context_title(name)} ({len(ds):,})")
+fig.colorbar(im, ax=axes, shrink=0.8, label="log10(1 + visits), 1 cm cells")
+plots.savefig(fig, "fig3_datasets")
+plt.show()
+
+# %%
+metrics = {
+    "transitions": {k: len(v) for k, v in datasets.items()},
+    "inference_size": CFG.inference_size,
+    "collection_seconds": {k: round(float(v), 1) for k, v in seconds.items()},
+    "collection_seconds_total": round(float(sum(seconds.values())), 1),
+    "coverage": {k: {m: round(float(x), 4) for m, x in row.items()} for k, row in cov.items()},
+    "calibration": {f"{r_['context']}/{r_['task']}": {k: round(v, 1) for k, v in r_.items() if k.startswith(("planner", "straight"))}
+                    for r_ in calib.to_dict("records")},
+    "agent": CFG.agent,
+    "train_source": "exorl" if CFG.exorl_dir else CFG.agent,
+}
+common.write_json("metrics/data.json", metrics)
+metrics["coverage"]

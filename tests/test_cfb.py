@@ -1,0 +1,159 @@
+"""Tests of Contextual FB task inference (cfb_lib.cfb) against a stand-in FB model."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from cfb_lib.cfb import infer_task, relabel
+from cfb_lib.classifiers import ClassifierConfig, ContextClassifier
+
+D = 8
+
+
+class StandInFB(nn.Module):
+    """Fixed random linear B(s') = sqrt(d)·normalize(W s'); infer_z as FB's Eq. 3."""
+
+    def __init__(self, obs_dim: int = 4, d: int = D, seed: int = 0) -> None:
+        super().__init__()
+        g = torch.Generator().manual_seed(seed)
+        self.W = nn.Parameter(torch.randn(d, obs_dim, generator=g), requires_grad=False)
+        self.calls: list[tuple[torch.Tensor, torch.Tensor]] = []
+
+    def B(self, next_obs: torch.Tensor) -> torch.Tensor:
+        return math.sqrt(self.W.shape[0]) * nn.functional.normalize(next_obs @ self.W.T, dim=-1)
+
+    def infer_z(self, next_obs: torch.Tensor, rewards: torch.Tensor) -> torch.Tensor:
+        assert isinstance(next_obs, torch.Tensor) and isinstance(rewards, torch.Tensor)
+        assert next_obs.device == self.W.device and rewards.device == self.W.device
+        assert next_obs.dtype == torch.float32 and rewards.dtype == torch.float32
+        self.calls.append((next_obs, rewards))
+        z = (rewards[:, None] * self.B(next_obs)).mean(0)
+        return math.sqrt(z.shape[0]) * nn.functional.normalize(z, dim=0)
+
+
+class ParameterFreeFB:
+    """An infer_z provider without parameters (its inputs must land on the CPU)."""
+
+    def __init__(self) -> None:
+        self.inner = StandInFB()
+
+    def infer_z(self, next_obs: torch.Tensor, rewards: torch.Tensor) -> torch.Tensor:
+        assert next_obs.device.type == "cpu"
+        return self.inner.infer_z(next_obs, rewards)
+
+
+class FixedDeltaR:
+    """Stub classifier returning a given Δr, recording its inputs."""
+
+    def __init__(self, values: np.ndarray) -> None:
+        self.values = np.asarray(values, dtype=np.float32)
+        self.seen = None
+
+    def delta_r(self, obs, actions, next_obs) -> torch.Tensor:
+        self.seen = (obs, actions, next_obs)
+        return torch.as_tensor(self.values)
+
+
+@pytest.fixture()
+def batch():
+    rng = np.random.default_rng(0)
+    k = 400
+    return {
+        "obs": rng.normal(size=(k, 4)).astype(np.float32),
+        "actions": rng.uniform(-1, 1, (k, 2)).astype(np.float32),
+        "next_obs": rng.normal(size=(k, 4)).astype(np.float32),
+        "rewards": rng.uniform(0, 1, k).astype(np.float32),
+    }
+
+
+def test_relabel_adds_scaled_delta_r():
+    r = np.array([0.0, 1.0, 0.5], dtype=np.float32)
+    dr = np.array([-2.0, 0.25, 0.0], dtype=np.float32)
+    np.testing.assert_array_equal(relabel(r, dr), r + dr)
+    np.testing.assert_allclose(relabel(r, dr, scale=0.5), r + 0.5 * dr)
+    assert relabel(r, dr).dtype == np.float32
+    with pytest.raises(ValueError, match="shape"):
+        relabel(r, dr[:2])
+    with pytest.raises(ValueError, match="non-finite"):
+        relabel(r, np.array([np.nan, 0.0, 0.0]))
+
+
+def test_cfb_without_classifier_is_vanilla_fb(batch):
+    model = StandInFB()
+    z, used = infer_task(model, batch["next_obs"], batch["rewards"])
+    np.testing.assert_array_equal(used, batch["rewards"])
+    direct = model.infer_z(torch.as_tensor(batch["next_obs"]), torch.as_tensor(batch["rewards"]))
+    assert torch.equal(z, direct)
+    assert z.shape == (D,)
+    assert torch.isclose(z.norm(), torch.tensor(math.sqrt(D)), atol=1e-5)
+
+
+def test_cfb_with_classifier_relabels_exactly(batch):
+    model = StandInFB()
+    clf = ContextClassifier(4, 2, ClassifierConfig(hidden=16), generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():  # a non-trivial correction: shift the test-logit bias of the transition head
+        clf.f_trans[-1].bias.copy_(torch.tensor([0.0, -0.7]))
+    z_cfb, used = infer_task(model, batch["next_obs"], batch["rewards"], classifier=clf,
+                             obs=batch["obs"], actions=batch["actions"])
+    dr = clf.delta_r(batch["obs"], batch["actions"], batch["next_obs"]).numpy()
+    assert np.abs(dr).mean() > 0.1
+    np.testing.assert_array_equal(used, relabel(batch["rewards"], dr))
+    _, sent = model.calls[-1]
+    np.testing.assert_array_equal(sent.numpy(), used)
+    z_fb, _ = infer_task(model, batch["next_obs"], batch["rewards"])
+    assert torch.isclose(z_cfb.norm(), torch.tensor(math.sqrt(D)), atol=1e-5)
+    assert not torch.allclose(z_cfb, z_fb)
+    # delta_r_scale scales the correction.
+    _, half = infer_task(model, batch["next_obs"], batch["rewards"], classifier=clf,
+                         obs=batch["obs"], actions=batch["actions"], delta_r_scale=0.5)
+    np.testing.assert_allclose(half, batch["rewards"] + 0.5 * dr, rtol=1e-6, atol=1e-6)
+
+
+def test_negative_delta_r_moves_z_away_from_blocked_transitions(batch):
+    model = StandInFB()
+    k = len(batch["rewards"])
+    rewards = np.ones(k, dtype=np.float32)
+    blocked = np.zeros(k, dtype=bool)
+    blocked[: k // 4] = True
+    dr = np.where(blocked, -10.0, 0.0).astype(np.float32)
+    stub = FixedDeltaR(dr)
+    z_fb, _ = infer_task(model, batch["next_obs"], rewards)
+    z_cfb, used = infer_task(model, batch["next_obs"], rewards, classifier=stub, obs=batch["obs"],
+                             actions=batch["actions"])
+    assert stub.seen is not None
+    np.testing.assert_array_equal(stub.seen[2], batch["next_obs"])
+    np.testing.assert_array_equal(used, rewards + dr)
+    with torch.no_grad():
+        b_blocked = model.B(torch.as_tensor(batch["next_obs"][blocked])).mean(0)
+    cos = nn.functional.cosine_similarity
+    assert cos(z_cfb, b_blocked, dim=0) < cos(z_fb, b_blocked, dim=0) - 0.5
+    assert cos(z_cfb, b_blocked, dim=0) < 0
+
+
+def test_parameter_free_model_gets_cpu_tensors(batch):
+    z, used = infer_task(ParameterFreeFB(), batch["next_obs"], batch["rewards"].astype(np.float64))
+    assert used.dtype == np.float32
+    assert torch.isclose(z.norm(), torch.tensor(math.sqrt(D)), atol=1e-5)
+
+
+def test_infer_task_input_checks(batch):
+    model = StandInFB()
+    with pytest.raises(ValueError, match="obs and actions"):
+        infer_task(model, batch["next_obs"], batch["rewards"], classifier=FixedDeltaR(batch["rewards"]))
+    with pytest.raises(ValueError, match="rewards"):
+        infer_task(model, batch["next_obs"], batch["rewards"][:10])
+    with pytest.raises(ValueError, match="same K"):
+        infer_task(model, batch["next_obs"], batch["rewards"], classifier=FixedDeltaR(batch["rewards"]),
+                   obs=batch["obs"][:10], actions=batch["actions"])
+
+
+def test_inputs_go_to_the_model_device(batch):
+    """Tensors are created on the device of the model's parameters ('meta' stands in for a GPU here)."""
+    model = StandInFB().to("meta")
+    z, _ = infer_task(model, batch["next_obs"], batch["rewards"])
+    assert z.device.type == "meta" and z.shape == (D,)

@@ -1,0 +1,304 @@
+"""Tests of cfb_lib.fb: hand-computed losses, B normalisation, z sampling and inference, I/O, exact resume."""
+
+from __future__ import annotations
+
+import csv
+import math
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from cfb_lib import fb
+from cfb_lib.config import ConfigError, from_dict
+from cfb_lib.fb import FBArch, FBConfig, FBModel
+
+TINY_ARCH = dict(z_dim=8, preprocessor_hidden_dim=32, preprocessor_output_dim=16, f_hidden_dim=32, b_hidden_dim=32,
+                 actor_hidden_dim=32)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Tiny networks run fastest on one thread (and do not stall when the other core is busy)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def tiny_cfg(**kw) -> FBConfig:
+    base = dict(arch=FBArch(**TINY_ARCH), batch_size=16, num_steps=30, log_every=5, eval_every=0,
+                checkpoint_every=10, device="cpu", seed=3)
+    base.update(kw)
+    return FBConfig(**base)
+
+
+def toy_data(n: int = 500, seed: int = 0) -> dict[str, np.ndarray]:
+    """Point-mass-like transitions: positions in [-0.3, 0.3]^2, s' = s + small action-driven step."""
+    rng = np.random.default_rng(seed)
+    pos = rng.uniform(-0.3, 0.3, (n, 2))
+    vel = rng.normal(0, 0.05, (n, 2))
+    act = rng.uniform(-1, 1, (n, 2))
+    vel2 = 0.9 * vel + 0.05 * act
+    obs = np.concatenate([pos, vel], 1).astype(np.float32)
+    nxt = np.concatenate([np.clip(pos + 0.02 * vel2, -0.3, 0.3), vel2], 1).astype(np.float32)
+    return {"observation": obs, "action": act.astype(np.float32), "next_observation": nxt}
+
+
+# ---------------------------------------------------------------------------------------------- losses
+
+
+def test_fb_measure_loss_hand_computed():
+    # Two transitions, d = 2, two F heads. B(s'_1) = e1, B(s'_2) = e2, so M_k = F_k B^T = F_k.
+    B = torch.tensor([[1.0, 0.0], [0.0, 1.0]])
+    F1 = torch.tensor([[1.0, 2.0], [3.0, 4.0]])
+    F2 = torch.tensor([[0.0, 1.0], [1.0, 0.0]])
+    M = torch.stack([F1, F2]) @ B.T  # [2, 2, 2]
+    target_M = torch.tensor([[2.0, 1.0], [0.0, 2.0]])
+    gamma = 0.5  # gamma * target = [[1, 0.5], [0, 1]]
+    # head 1: off-diagonal diffs (0,1): 2 - 0.5 = 1.5 -> 2.25; (1,0): 3 - 0 = 3 -> 9
+    #         0.5 * mean(2.25, 9) = 0.5 * 5.625 = 2.8125; diagonal mean (1 + 4) / 2 = 2.5 -> 0.3125
+    # head 2: off-diagonal diffs (0,1): 1 - 0.5 = 0.5 -> 0.25; (1,0): 1 - 0 = 1 -> 1
+    #         0.5 * mean(0.25, 1) = 0.3125; diagonal mean (0 + 0) / 2 = 0 -> 0.3125
+    # total 0.3125 + 0.3125 = 0.625
+    assert fb.fb_measure_loss(M, target_M, gamma).item() == pytest.approx(0.625)
+    # a per-transition discount tensor gives the same value
+    assert fb.fb_measure_loss(M, target_M, torch.tensor([0.5, 0.5])).item() == pytest.approx(0.625)
+    # the target's diagonal never enters the loss
+    assert fb.fb_measure_loss(M, target_M + 7 * torch.eye(2), gamma).item() == pytest.approx(0.625)
+
+
+def test_ortho_loss_hand_computed():
+    B = torch.tensor([[1.0, 2.0], [3.0, 0.0]])
+    # C = B B^T = [[1+4, 3+0], [3+0, 9+0]] = [[5, 3], [3, 9]]
+    # off-diagonal mean of C^2 = (9 + 9) / 2 = 9; diagonal mean = (5 + 9) / 2 = 7 -> 9 - 2 * 7 = -5
+    assert fb.ortho_loss(B).item() == pytest.approx(-5.0)
+
+
+def test_actor_loss_and_smoothing():
+    F_out = torch.tensor([[[1.0, 2.0]], [[3.0, -1.0]]])  # [2 heads, 1, d=2]
+    z = torch.tensor([[1.0, 1.0]])
+    # Q_1 = 1 + 2 = 3, Q_2 = 3 - 1 = 2 -> -min = -2
+    assert fb.actor_loss(F_out, z).item() == pytest.approx(-2.0)
+    mean = torch.tensor([0.9, 0.0, -0.5], requires_grad=True)
+    a = fb.smooth_action(mean, torch.tensor([0.5, -0.1, -0.6]), clip=0.3)
+    # 0.9 + 0.3 -> clamped to 1; 0 - 0.1; -0.5 - 0.3
+    assert torch.allclose(a, torch.tensor([1.0, -0.1, -0.8]))
+    a.sum().backward()  # straight-through: the gradient reaches the mean even where clamped
+    assert torch.equal(mean.grad, torch.ones(3))
+
+
+# ---------------------------------------------------------------------------------------------- networks
+
+
+def test_mlp_first_layer_layernorm_tanh():
+    net = fb.mlp(5, 16, 3, 4)
+    kinds = [type(m) for m in net]
+    assert kinds == [nn.Linear, nn.LayerNorm, nn.Tanh, nn.Linear, nn.ReLU, nn.Linear, nn.ReLU, nn.Linear]
+
+
+def test_paper_sizes():
+    m = FBModel(FBArch())
+    count = lambda mod: sum(p.numel() for p in mod.parameters())  # noqa: E731
+    lin = lambda i, o: i * o + o  # noqa: E731
+    ln = 2 * 1024  # LayerNorm affine of a 1024-wide first layer
+    pre = lambda i: lin(i, 1024) + ln + lin(1024, 1024) + lin(1024, 512)  # noqa: E731
+    head = lin(1024, 1024) + ln + lin(1024, 1024) + lin(1024, 100)
+    assert count(m.forward_map) == pre(4 + 2) + pre(4 + 100) + 2 * head  # 7.68M
+    assert count(m.backward_map) == lin(4, 256) + 2 * 256 + 2 * lin(256, 256) + lin(256, 100)  # 0.16M
+    assert count(m.actor) == pre(4) + pre(4 + 100) + lin(1024, 1024) + ln + lin(1024, 1024) + lin(1024, 2)  # 5.37M
+    out = m.forward_map(torch.zeros(3, 4), torch.zeros(3, 2), torch.zeros(3, 100))
+    assert out.shape == (2, 3, 100)
+
+
+def test_backward_norm_is_sqrt_d():
+    arch = FBArch(**TINY_ARCH)
+    B = fb.BackwardMap(arch)
+    obs = 10 * torch.randn(64, arch.obs_dim)
+    assert torch.allclose(B(obs).norm(dim=-1), torch.full((64,), math.sqrt(arch.z_dim)), atol=1e-5)
+
+
+def test_act_and_policy_shapes():
+    model = FBModel(FBArch(**TINY_ARCH))
+    z = fb.sample_sphere(1, 8, torch.Generator().manual_seed(0))[0]
+    a = model.act(torch.randn(5, 4), z)
+    assert a.shape == (5, 2) and a.abs().max() <= 1
+    policy = fb.make_policy(model, z)
+    out = policy(np.zeros((3, 4), np.float32))
+    assert isinstance(out, np.ndarray) and out.shape == (3, 2)
+    assert policy(np.zeros(4, np.float32)).shape == (2,)
+
+
+# ---------------------------------------------------------------------------------------------- z
+
+
+@pytest.mark.parametrize("ratio", [0.0, 0.5, 1.0])
+def test_sample_train_z_norm_and_mix_ratio(ratio):
+    torch.manual_seed(0)
+    B = fb.BackwardMap(FBArch(**TINY_ARCH))
+    obs = torch.randn(4000, 4)
+    z = fb.sample_train_z(B, obs, ratio, torch.Generator().manual_seed(1))
+    assert torch.allclose(z.norm(dim=-1), torch.full((4000,), math.sqrt(8)), atol=1e-5)
+    # a z drawn from B equals B(s) of some batch state (cosine 1); a uniform z (d = 8) essentially never does
+    with torch.no_grad():
+        cos = (z @ B(obs).T / 8).amax(dim=1)
+    frac_b = (cos > 1 - 1e-5).float().mean().item()
+    assert abs(frac_b - ratio) < 0.04
+
+
+def test_infer_z_points_to_rewarded_states():
+    torch.manual_seed(0)
+    model = FBModel(FBArch(**TINY_ARCH))
+    rng = np.random.default_rng(0)
+    # two clusters of states: rewarded around (1, 1), unrewarded around (-1, -1) (B is untrained, so far apart)
+    good = np.concatenate([rng.normal(1.0, 0.05, (300, 2)), np.zeros((300, 2))], 1)
+    bad = np.concatenate([rng.normal(-1.0, 0.05, (700, 2)), np.zeros((700, 2))], 1)
+    states = torch.tensor(np.concatenate([good, bad]), dtype=torch.float32)
+    rewards = torch.cat([torch.ones(300), torch.zeros(700)])
+    z = model.infer_z(states, rewards)
+    assert z.shape == (8,) and z.norm().item() == pytest.approx(math.sqrt(8), rel=1e-5)
+    with torch.no_grad():
+        B = model.backward_map(states)
+    cos = B @ z / 8
+    assert cos[:300].mean() > cos[300:].mean() + 0.1
+    # z is exactly the projected reward-weighted mean of B(s')
+    assert torch.allclose(z, fb.project_z(B[:300].mean(0)), atol=1e-5)
+    # scale invariance and independence of the chunk size
+    assert torch.allclose(model.infer_z(states, 3 * rewards), z, atol=1e-5)
+    assert torch.allclose(model.infer_z(states, rewards, batch_size=7), z, atol=1e-5)
+    goal = model.infer_z_goal(torch.tensor([0.2, 0.2, 0.0, 0.0]))
+    assert goal.shape == (8,) and goal.norm().item() == pytest.approx(math.sqrt(8), rel=1e-5)
+
+
+# ---------------------------------------------------------------------------------------------- I/O
+
+
+def test_save_load_round_trip(tmp_path):
+    torch.manual_seed(0)
+    model = FBModel(FBArch(**TINY_ARCH))
+    fb.save_model(model, tmp_path / "model.pt")
+    loaded = fb.load_model(tmp_path / "model.pt")
+    assert loaded.arch == model.arch
+    obs, z = torch.randn(6, 4), fb.sample_sphere(6, 8, torch.Generator().manual_seed(0))
+    assert torch.equal(loaded.act(obs, z), model.act(obs, z))
+    r = torch.rand(6)
+    assert torch.equal(loaded.infer_z(obs, r), model.infer_z(obs, r))
+    for (k, a), (_, b) in zip(model.state_dict().items(), loaded.state_dict().items()):
+        assert torch.equal(a, b), k
+
+
+# ---------------------------------------------------------------------------------------------- config
+
+
+def test_config_defaults_are_table3():
+    cfg = FBConfig()
+    assert (cfg.arch.z_dim, cfg.arch.f_hidden_dim, cfg.arch.f_hidden_layers) == (100, 1024, 2)
+    assert (cfg.arch.b_hidden_dim, cfg.arch.b_hidden_layers) == (256, 3)
+    assert (cfg.arch.preprocessor_hidden_dim, cfg.arch.preprocessor_hidden_layers, cfg.arch.preprocessor_output_dim) == (
+        1024, 2, 512)
+    assert (cfg.lr, cfg.batch_size, cfg.discount, cfg.tau) == (1e-4, 512, 0.99, 0.01)
+    assert (cfg.policy_noise, cfg.noise_clip, cfg.z_mix_ratio) == (0.2, 0.3, 0.5)
+    assert (cfg.num_steps, cfg.inference_labels, cfg.bf16) == (1_000_000, 10_000, False)
+
+
+def test_config_errors():
+    with pytest.raises(ConfigError, match="z_dimm"):
+        from_dict(FBConfig, {"arch": {"z_dimm": 3}})
+    with pytest.raises(ConfigError, match="batchsize"):
+        from_dict(FBConfig, {"batchsize": 3})
+    with pytest.raises(ConfigError, match="z_mix_ratio"):
+        from_dict(FBConfig, {"z_mix_ratio": 1.5})
+    with pytest.raises(ConfigError, match="lr"):
+        from_dict(FBConfig, {"lr": "fast"})
+    with pytest.raises(ValueError, match="batch_size"):
+        FBConfig(batch_size=1)
+    with pytest.raises(ValueError, match="b_hidden_layers"):
+        FBArch(b_hidden_layers=0)
+    cfg = from_dict(FBConfig, {"arch": {"z_dim": 8}, "num_steps": 1e3})
+    assert cfg.arch.z_dim == 8 and cfg.num_steps == 1000 and cfg.arch.f_hidden_dim == 1024
+
+
+# ---------------------------------------------------------------------------------------------- training
+
+
+def _read_curve(path):
+    with open(path) as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_short_training_run_writes_outputs_and_learns(tmp_path):
+    cfg = tiny_cfg(num_steps=150, log_every=25, eval_every=50, checkpoint_every=50, lr=1e-3, batch_size=32)
+    calls = []
+
+    def eval_fn(model, step):
+        calls.append(step)
+        return {"return_goal": float(step), "ret2": 1.0}
+
+    model = fb.train(cfg, toy_data(), tmp_path, eval_fn=eval_fn, progress=False)
+    assert isinstance(model, FBModel)
+    assert calls == [50, 100, 150]
+    rows = _read_curve(tmp_path / "curve.csv")
+    assert list(rows[0]) == ["step", "fb_loss", "ortho_loss", "actor_loss", "return_goal", "ret2"]
+    assert [int(r["step"]) for r in rows] == [25, 50, 75, 100, 125, 150]
+    assert rows[1]["return_goal"] == "50.0" and rows[0]["return_goal"] == ""
+    fb_loss = [float(r["fb_loss"]) for r in rows]
+    assert all(math.isfinite(v) for v in fb_loss)
+    assert fb_loss[-1] < fb_loss[0]
+    assert (tmp_path / "checkpoint.pt").exists() and (tmp_path / "model.pt").exists()
+    loaded = fb.load_model(tmp_path / "model.pt")
+    obs = torch.randn(4, 4)
+    z = fb.sample_sphere(1, 8, torch.Generator().manual_seed(0))[0]
+    assert torch.equal(loaded.act(obs, z), model.act(obs, z))
+
+
+def _agent_state(path):
+    return torch.load(path / "checkpoint.pt", weights_only=True)
+
+
+def test_resume_is_exact(tmp_path):
+    data = toy_data()
+    cfg = tiny_cfg(log_every=3)  # the stop at step 20 falls inside a logging interval
+    a = fb.train(cfg, data, tmp_path / "a", progress=False)
+    b = fb.train(cfg, data, tmp_path / "b", progress=False, stop_after=20)
+    assert _agent_state(tmp_path / "b")["step"] == 20 and not (tmp_path / "b" / "model.pt").exists()
+    # after 20 of 30 steps the parameters still differ from the finished run
+    assert not all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
+    b = fb.train(cfg, data, tmp_path / "b", progress=False)
+    for (k, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items()):
+        assert torch.equal(x, y), k
+    sa, sb = _agent_state(tmp_path / "a"), _agent_state(tmp_path / "b")
+    assert sa["step"] == sb["step"] == 30
+    for name in ("target_forward", "target_backward"):
+        for k, x in sa["agent"][name].items():
+            assert torch.equal(x, sb["agent"][name][k]), (name, k)
+    assert torch.equal(sa["generator"], sb["generator"])
+    assert (tmp_path / "a" / "curve.csv").read_text() == (tmp_path / "b" / "curve.csv").read_text()
+    # a finished run re-invoked is a no-op that returns the same model
+    c = fb.train(cfg, data, tmp_path / "a", progress=False)
+    assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), c.state_dict().values()))
+    # resuming with a different config is refused, naming the difference
+    with pytest.raises(ValueError, match=r"lr: checkpoint 0\.0001 != config 0\.002"):
+        fb.train(tiny_cfg(log_every=3, lr=2e-3), data, tmp_path / "b", progress=False)
+
+
+def test_divergence_names_the_step(tmp_path):
+    cfg = tiny_cfg(lr=1e12, log_every=5, num_steps=10)
+    with pytest.raises(FloatingPointError, match=r"non-finite loss \(.*_loss = (nan|inf|-inf) at step \d+"):
+        fb.train(cfg, toy_data(), tmp_path, progress=False)
+    assert not (tmp_path / "model.pt").exists()
+
+
+def test_nan_in_data_is_rejected(tmp_path):
+    data = toy_data()
+    data["action"][3, 1] = np.nan
+    with pytest.raises(ValueError, match="'action' holds 1 rows"):
+        fb.train(tiny_cfg(), data, tmp_path, progress=False)
+
+
+def test_bf16_update_runs():
+    agent = fb.FBAgent(tiny_cfg(bf16=True), "cpu")
+    data = {k: torch.as_tensor(v[:16]) for k, v in toy_data().items()}
+    losses = agent.update(data["observation"], data["action"], data["next_observation"],
+                          torch.Generator().manual_seed(0))
+    assert losses.shape == (3,) and losses.dtype == torch.float32 and torch.isfinite(losses).all()

@@ -1,0 +1,119 @@
+"""The notebooks and the DVC pipeline: parameter plumbing, and the whole pipeline at smoke size.
+
+The end-to-end test copies the repository into a temporary folder, switches it to the smoke profile and
+runs `dvc repro` there, so every notebook is executed by papermill while the committed outputs stay as
+they are.
+"""
+
+import json
+import os
+import shlex
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from cfb_lib import config, run_notebook
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def stages():
+    with open(ROOT / "dvc.yaml") as fh:
+        return yaml.safe_load(fh)["stages"]
+
+
+def stage_command(stage: dict) -> list[str]:
+    cmd = stage["do"]["cmd"] if "do" in stage else stage["cmd"]
+    return shlex.split(cmd if isinstance(cmd, str) else cmd[-1])
+
+
+def test_every_stage_section_is_a_notebook_parameter_and_tracked():
+    import jupytext
+
+    for name, stage in stages().items():
+        argv = stage_command(stage)
+        nb_path = argv[argv.index("cfb_lib.run_notebook") + 1]
+        secs = argv[argv.index("--sections") + 1:]
+        secs = secs[: next((i for i, a in enumerate(secs) if a.startswith("-")), len(secs))]
+        names = run_notebook.parameter_names(jupytext.read(ROOT / nb_path))
+        assert set(secs) <= names, (name, set(secs) - names)
+        tracked = set((stage.get("do", stage)).get("params", []))
+        assert set(secs) <= tracked, f"stage {name}: sections {set(secs) - tracked} are not in params"
+        assert nb_path in (stage.get("do", stage))["deps"]
+
+
+def test_params_key_missing_from_parameters_cell_fails_naming_it(tmp_path):
+    params = config.load_params(ROOT / "params.yaml")
+    params["surprise"] = {"a": 1}
+    p = tmp_path / "params.yaml"
+    p.write_text(yaml.safe_dump(params))
+    with pytest.raises(config.ConfigError, match="key 'surprise' is not a parameter of notebooks/01_data.py"):
+        run_notebook.build_parameters("notebooks/01_data.py", ["data", "surprise"], [], str(p))
+
+
+def test_profiles_only_override_existing_keys(tmp_path):
+    for prof in sorted((ROOT / "profiles").glob("*.yaml")):
+        p = tmp_path / "params.yaml"
+        shutil.copy(ROOT / "params.yaml", p)
+        merged = config.apply_profile(prof, p)  # raises ConfigError on a key params.yaml lacks
+        assert config.load_params(p) == merged
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("data:\n  train_step: 3\n")
+    with pytest.raises(config.ConfigError, match="data.train_step does not exist"):
+        config.apply_profile(bad, p)
+
+
+def snapshot(root: Path) -> dict[str, int]:
+    """Modification times of the pipeline outputs (metrics, figures, reports, dvc.lock, params.yaml)."""
+    paths = [root / "dvc.lock", root / "params.yaml"]
+    for sub in ("metrics", "figures", "reports", "results"):
+        paths += sorted((root / sub).glob("*")) if (root / sub).exists() else []
+    return {str(p.relative_to(root)): p.stat().st_mtime_ns for p in paths if p.exists()}
+
+
+@pytest.fixture(scope="module")
+def smoke_repo(tmp_path_factory):
+    """A temporary copy of the repository (tracked and untracked-not-ignored files), smoke profile."""
+    before = snapshot(ROOT)
+    dst = tmp_path_factory.mktemp("smoke_repo")
+    files = subprocess.run(["git", "ls-files", "--cached", "--others", "--exclude-standard", "-z"], cwd=ROOT,
+                           capture_output=True, text=True, check=True).stdout.split("\0")
+    for f in filter(None, files):
+        src = ROOT / f
+        if src.is_file():
+            (dst / f).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src, dst / f)
+    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}",
+           "DVC_NO_ANALYTICS": "1", "MUJOCO_GL": "disable", "PYTHONPATH": str(dst)}
+    subprocess.run(["git", "init", "-q"], cwd=dst, check=True)
+    subprocess.run([sys.executable, "-m", "cfb_lib.config", "smoke"], cwd=dst, check=True, env=env)
+    proc = subprocess.run(["dvc", "repro"], cwd=dst, env=env, capture_output=True, text=True, timeout=1500)
+    if proc.returncode:
+        pytest.fail(f"dvc repro (smoke) failed:\n{proc.stdout[-4000:]}\n{proc.stderr[-4000:]}")
+    return dst, before
+
+
+@pytest.mark.slow
+def test_smoke_pipeline_executes_every_notebook(smoke_repo):
+    smoke_repo, before = smoke_repo
+    for name, stage in stages().items():
+        argv = stage_command(stage)
+        out = argv[argv.index("cfb_lib.run_notebook") + 2]
+        if "${" in out:  # foreach stages: one executed notebook per item
+            continue
+        nb = json.loads((smoke_repo / out).read_text())
+        errors = [o for c in nb["cells"] if c["cell_type"] == "code" for o in c.get("outputs", [])
+                  if o.get("output_type") == "error"]
+        assert not errors, (name, errors[:1])
+    data = json.loads((smoke_repo / "metrics/data.json").read_text())
+    smoke = yaml.safe_load((ROOT / "profiles/smoke.yaml").read_text())["data"]
+    assert data["transitions"]["train"] >= smoke["train_steps"]
+    assert set(data["transitions"]) == {"train", "top_left", "top_middle", "middle_right"}
+    for fig in ("fig2_contexts", "fig3_datasets"):
+        assert (smoke_repo / "figures" / f"{fig}.png").stat().st_size > 10_000
+    # the outputs of this checkout were not touched by the smoke run
+    assert snapshot(ROOT) == before

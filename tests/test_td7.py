@@ -1,0 +1,257 @@
+"""Tests of cfb_lib.td7 (offline TD7, the oracle baseline). CPU, small sizes, about half a minute in all."""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+import torch
+
+from cfb_lib import td7
+from cfb_lib.config import ConfigError, from_dict
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Tiny networks run fastest (and most reproducibly) on one intra-op thread."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def tiny_cfg(**kw) -> td7.TD7Config:
+    base = dict(batch_size=32, zs_dim=8, enc_hidden=16, critic_hidden=16, actor_hidden=16, num_steps=30,
+                target_update_every=5, log_every=4, eval_every=10, checkpoint_every=10, device="cpu",
+                seed=3)
+    base.update(kw)
+    return td7.TD7Config(**base)
+
+
+def reach_data(n: int = 2000, seed: int = 0) -> dict[str, np.ndarray]:
+    """1-D reach task: x in [-1, 1], x' = clip(x + 0.1·a), reward 1 - |x'|, uniform random actions."""
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(-1, 1, (n, 1)).astype(np.float32)
+    a = rng.uniform(-1, 1, (n, 1)).astype(np.float32)
+    x2 = np.clip(x + 0.1 * a, -1, 1).astype(np.float32)
+    return {"observation": x, "action": a, "reward": (1 - np.abs(x2[:, 0])).astype(np.float32),
+            "next_observation": x2}
+
+
+def random_data(n: int = 200, obs_dim: int = 4, act_dim: int = 2, seed: int = 0) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return {"observation": rng.normal(size=(n, obs_dim)).astype(np.float32),
+            "action": rng.uniform(-1, 1, (n, act_dim)).astype(np.float32),
+            "reward": rng.normal(size=n).astype(np.float32),
+            "next_observation": rng.normal(size=(n, obs_dim)).astype(np.float32)}
+
+
+# -- pure functions ----------------------------------------------------------------------------
+
+
+def test_avg_l1_norm_hand_computed():
+    x = torch.tensor([[1.0, -3.0, 2.0, -2.0], [0.0, 0.0, 0.0, 0.0], [4.0, 4.0, -4.0, 0.0]])
+    out = td7.avg_l1_norm(x)
+    # mean |x| per row: 2, 0 (-> eps, stays 0), 3
+    expected = torch.tensor([[0.5, -1.5, 1.0, -1.0], [0.0, 0.0, 0.0, 0.0], [4 / 3, 4 / 3, -4 / 3, 0.0]])
+    torch.testing.assert_close(out, expected)
+
+
+def test_lap_huber_hand_computed():
+    td = torch.tensor([[0.5, 2.0], [0.0, 1.0], [0.9, 3.0]])
+    # min_priority 1: rows 0.125 + 2 = 2.125; 0 + 1 = 1 (x = 1 is not < 1); 0.405 + 3 = 3.405
+    assert td7.lap_huber(td, 1.0).item() == pytest.approx((2.125 + 1.0 + 3.405) / 3)
+    # min_priority 2: rows 0.125 + 4 = 4.125; 0 + 0.5 = 0.5; 0.405 + 6 = 6.405
+    assert td7.lap_huber(td, 2.0).item() == pytest.approx((4.125 + 0.5 + 6.405) / 3)
+
+
+def test_lap_priority_hand_computed():
+    td = torch.tensor([[0.5, 0.2], [2.0, 1.0], [0.1, 5.0]])
+    expected = torch.tensor([1.0, 2.0 ** 0.4, 5.0 ** 0.4])
+    torch.testing.assert_close(td7.lap_priority(td, 0.4, 1.0), expected)
+
+
+def test_bc_actor_loss_hand_computed():
+    q = torch.tensor([[1.0, 3.0], [-2.0, 2.0]], requires_grad=True)
+    pi = torch.tensor([[0.5], [0.0]])
+    a = torch.tensor([[0.0], [1.0]])
+    # mean Q = 1, mean |Q| = 2, MSE = (0.25 + 1) / 2 = 0.625 -> -1 + 0.1 * 2 * 0.625 = -0.875
+    loss = td7.td3_bc_actor_loss(q, pi, a, 0.1)
+    assert loss.item() == pytest.approx(-0.875)
+    loss.backward()  # mean|Q| is detached: dL/dQ = -1/4 everywhere
+    torch.testing.assert_close(q.grad, torch.full((2, 2), -0.25))
+    assert td7.td3_bc_actor_loss(q, pi, a, 0.0).item() == pytest.approx(-1.0)
+
+
+def test_value_clip_range_updates_only_at_target_updates():
+    vc = td7.ValueClip()
+    q = torch.tensor([-10.0, 2.0, 10.0])
+    torch.testing.assert_close(vc.clip(q), torch.zeros(3))  # the reference starts at [0, 0]
+    vc.observe(torch.tensor([[-3.0], [5.0]]))
+    torch.testing.assert_close(vc.clip(q), torch.zeros(3))  # observed, but no target update yet
+    vc.on_target_update()
+    torch.testing.assert_close(vc.clip(q), torch.tensor([-3.0, 2.0, 5.0]))
+    vc.observe(torch.tensor([[7.0]]))
+    torch.testing.assert_close(vc.clip(q), torch.tensor([-3.0, 2.0, 5.0]))
+    vc.on_target_update()  # running range over all targets: min stays -3, max becomes 7
+    torch.testing.assert_close(vc.clip(q), torch.tensor([-3.0, 2.0, 7.0]))
+    torch.testing.assert_close(td7.clip_value(q, -1.0, 1.0), torch.tensor([-1.0, 1.0, 1.0]))
+
+
+def test_agent_clip_range_changes_only_at_target_update():
+    cfg = tiny_cfg(target_update_every=5)
+    buf = td7.LAPBuffer(random_data(), torch.device("cpu"), cfg.alpha, cfg.min_priority)
+    agent = td7.TD7Agent(cfg, buf.obs_dim, buf.act_dim, device="cpu")
+    ranges = []
+    for _ in range(10):
+        agent.update(buf)
+        ranges.append((agent.value_clip.lo.item(), agent.value_clip.hi.item()))
+    assert all(r == (0.0, 0.0) for r in ranges[:4])
+    assert ranges[4] != (0.0, 0.0) and all(r == ranges[4] for r in ranges[4:9])
+
+
+# -- LAP sampling --------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("block", [None, 2, 4])  # default (1 row per block here), 2 blocks, 1 block
+def test_lap_sampling_follows_priority_power_alpha(block):
+    data = random_data(n=4)
+    buf = td7.LAPBuffer(data, torch.device("cpu"), alpha=0.4, min_priority=1.0, block=block)
+    assert torch.equal(buf.priority[:4], torch.ones(4))  # all start at 1
+    td = torch.tensor([[0.5, 0.2], [2.0, 1.0], [5.0, 4.0], [0.0, 10.0]])  # |δ| per head
+    buf.update_priority(torch.arange(4), td)
+    p = np.array([1.0, 2.0, 5.0, 10.0]) ** 0.4
+    g = torch.Generator().manual_seed(0)
+    idx = buf.sample_indices(200_000, g).numpy()
+    freq = np.bincount(idx, minlength=4) / idx.size
+    np.testing.assert_allclose(freq, p / p.sum(), atol=0.005)
+    assert buf.max_priority.item() == pytest.approx(10.0 ** 0.4)
+
+
+def test_lap_sampling_many_blocks_with_padding():
+    n = 50  # blocks of 8 rows, the last one padded with zero mass
+    buf = td7.LAPBuffer(random_data(n=n), torch.device("cpu"), alpha=0.4, min_priority=1.0, block=8)
+    assert buf.n_blocks == 7
+    td = torch.rand(n, 2, generator=torch.Generator().manual_seed(1)) * 20
+    buf.update_priority(torch.arange(n), td)
+    p = td7.lap_priority(td, 0.4, 1.0).numpy().astype(np.float64)
+    idx = buf.sample_indices(200_000, torch.Generator().manual_seed(2)).numpy()
+    assert idx.max() < n
+    freq = np.bincount(idx, minlength=n) / idx.size
+    np.testing.assert_allclose(freq, p / p.sum(), atol=0.0025)
+    buf.reset_max_priority()
+    assert buf.max_priority.item() == pytest.approx(p.max(), rel=1e-6)
+
+
+# -- learning --------------------------------------------------------------------------------------
+
+
+def test_td7_solves_1d_reach(tmp_path):
+    cfg = tiny_cfg(batch_size=64, zs_dim=16, enc_hidden=32, critic_hidden=32, actor_hidden=32,
+                   num_steps=1500, target_update_every=50, log_every=500, eval_every=500,
+                   checkpoint_every=1500, discount=0.9, seed=0)
+    agent = td7.train(cfg, reach_data(), tmp_path, progress=False)
+    act = agent.act(torch.tensor([[-0.5], [0.5], [-0.9], [0.9]]))[:, 0]
+    assert act[0] > 0.15 and act[2] > 0.15, act  # left of the goal: move right
+    assert act[1] < -0.15 and act[3] < -0.15, act  # right of the goal: move left
+    rows = list(csv.DictReader(open(tmp_path / "curve.csv")))
+    assert [int(r["step"]) for r in rows] == [500, 1000, 1500]
+    assert float(rows[-1]["critic_loss"]) < float(rows[0]["critic_loss"]) * 2
+
+
+# -- persistence -------------------------------------------------------------------------------
+
+
+def test_save_load_round_trip(tmp_path):
+    cfg = tiny_cfg(num_steps=12)
+    agent = td7.train(cfg, random_data(), tmp_path / "run", progress=False)
+    td7.save_agent(agent, tmp_path / "agent.pt")
+    loaded = td7.load_agent(tmp_path / "agent.pt", device="cpu")
+    assert loaded.cfg == cfg and loaded.step == 12
+    a, b = agent.tensors(), loaded.tensors()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    obs = torch.randn(5, 4)
+    assert torch.equal(agent.act(obs), loaded.act(obs))
+    out = td7.make_policy(loaded)(obs.numpy())
+    assert out.shape == (5, 2) and out.dtype == np.float32
+    np.testing.assert_array_equal(out, agent.act(obs).numpy())
+
+
+def assert_same(a, b, where="checkpoint"):
+    """Recursive exact equality of checkpoint contents (tensors, dicts, lists, NaN-aware floats)."""
+    if isinstance(a, torch.Tensor):
+        assert isinstance(b, torch.Tensor) and a.shape == b.shape, where
+        assert torch.equal(a, b) or (torch.isnan(a).all() and torch.isnan(b).all()), where
+    elif isinstance(a, dict):
+        assert isinstance(b, dict) and a.keys() == b.keys(), where
+        for k in a:
+            assert_same(a[k], b[k], f"{where}.{k}")
+    elif isinstance(a, (list, tuple)):
+        assert isinstance(b, (list, tuple)) and len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b)):
+            assert_same(x, y, f"{where}[{i}]")
+    elif isinstance(a, float) and np.isnan(a):
+        assert isinstance(b, float) and np.isnan(b), where
+    else:
+        assert a == b, f"{where}: {a!r} != {b!r}"
+
+
+def test_resume_equals_uninterrupted(tmp_path):
+    # Stops at an even step (the next row's actor loss is the restored one), then in the last target
+    # period (the restored max priority survives to the end); logs every update.
+    cfg = tiny_cfg(num_steps=30, checkpoint_every=10, target_update_every=7, log_every=1)
+    data = random_data()
+    evals = lambda agent, step: {"mean_action": float(agent.act(torch.ones(3, 4)).mean())}  # noqa: E731
+    full = td7.train(cfg, data, tmp_path / "full", eval_fn=evals, progress=False)
+    part = td7.train(cfg, data, tmp_path / "part", eval_fn=evals, progress=False, stop_after=12)
+    assert part.step == 12
+    assert td7.train(cfg, data, tmp_path / "part", eval_fn=evals, progress=False, stop_after=29).step == 29
+    resumed = td7.train(cfg, data, tmp_path / "part", eval_fn=evals, progress=False)
+    assert resumed.step == 30
+    a, b = full.tensors(), resumed.tensors()
+    assert all(torch.equal(a[k], b[k]) for k in a), [k for k in a if not torch.equal(a[k], b[k])]
+    ca, cb = (td7.load_checkpoint(tmp_path / d / "checkpoint.pt") for d in ("full", "part"))
+    assert_same(ca, cb)  # networks, optimisers, priorities, clip range, generator, curve
+    assert (tmp_path / "full" / "curve.csv").read_text() == (tmp_path / "part" / "curve.csv").read_text()
+    # Resuming with another config is refused, naming the field.
+    with pytest.raises(ValueError, match="bc_lambda"):
+        td7.train(tiny_cfg(num_steps=30, checkpoint_every=10, target_update_every=7, log_every=1,
+                           bc_lambda=0.5), data, tmp_path / "part", progress=False)
+
+
+def test_nonfinite_loss_names_step(tmp_path, monkeypatch):
+    calls = {"n": 0}
+    real = td7.lap_huber
+
+    def nan_on_third(td, min_priority=1.0):
+        calls["n"] += 1
+        loss = real(td, min_priority)
+        return loss * float("nan") if calls["n"] == 3 else loss
+
+    monkeypatch.setattr(td7, "lap_huber", nan_on_third)
+    with pytest.raises(FloatingPointError, match=r"critic_loss at step 3"):
+        td7.train(tiny_cfg(log_every=5, checkpoint_every=100), random_data(), tmp_path, progress=False)
+    assert not (tmp_path / "checkpoint.pt").exists()  # nothing non-finite was saved
+
+
+# -- configuration -------------------------------------------------------------------------------
+
+
+def test_config_defaults_are_table4():
+    c = td7.TD7Config()
+    assert (c.batch_size, c.discount, c.target_update_every, c.target_policy_noise, c.noise_clip,
+            c.policy_freq, c.alpha, c.min_priority, c.bc_lambda, c.zs_dim, c.enc_hidden,
+            c.critic_hidden, c.actor_hidden, c.lr, c.num_steps) == (
+        256, 0.99, 250, 0.2, 0.5, 2, 0.4, 1.0, 0.1, 256, 256, 256, 256, 3e-4, 1_000_000)
+
+
+def test_config_errors_name_the_key(tmp_path):
+    with pytest.raises(ConfigError, match="polcy_freq"):
+        from_dict(td7.TD7Config, {"polcy_freq": 2}, "td7")
+    with pytest.raises(ConfigError, match="discount"):
+        from_dict(td7.TD7Config, {"discount": 1.5}, "td7")
+    with pytest.raises(ValueError, match="batch_size"):
+        td7.TD7Config(batch_size=0)
+    with pytest.raises(ValueError, match="unknown key"):
+        td7.train(tiny_cfg(), {**random_data(), "rewards": np.zeros(200)}, tmp_path, progress=False)
