@@ -31,3 +31,164 @@ stages:
     metrics:
       - metrics/data.json:
           cache: false
+  fb:
+    foreach: ${seeds}
+    do:
+      cmd: python -m cfb_lib.run_notebook notebooks/02_fb_pretraining.py reports/02_fb_seed${item}.ipynb --sections runtime env fb evaluation -p seed ${item}
+      deps:
+        - notebooks/02_fb_pretraining.py
+        - cfb_lib/fb.py
+        - cfb_lib/cfb.py
+        - cfb_lib/evaluation.py
+        - data/datasets
+      params:
+        - runtime
+        - env
+        - fb
+        - evaluation
+      outs:
+        - data/models/fb/seed${item}.pt
+        - reports/02_fb_seed${item}.ipynb:
+            cache: false
+        - figures/fb_curves_seed${item}.png:
+            cache: false
+        - figures/fb_curves_seed${item}.pdf:
+            cache: false
+        - figures/fb_rollouts_seed${item}.png:
+            cache: false
+        - figures/fb_rollouts_seed${item}.pdf:
+            cache: false
+      metrics:
+        - metrics/fb_seed${item}.json:
+            cache: false
+      plots:
+        - metrics/fb_seed${item}_curve.csv:
+            cache: false
+            x: step
+  classifiers:
+    foreach: ${seeds}
+    do:
+      cmd: python -m cfb_lib.run_notebook notebooks/03_classifiers.py reports/03_classifiers_seed${item}.ipynb --sections runtime env contexts classifiers -p seed ${item}
+      deps:
+        - notebooks/03_classifiers.py
+        - cfb_lib/classifiers.py
+        - data/datasets
+      params:
+        - runtime
+        - env
+        - contexts
+        - classifiers
+      outs:
+        - data/models/clf/seed${item}
+        - reports/03_classifiers_seed${item}.ipynb:
+            cache: false
+        - figures/clf_delta_r_seed${item}.png:
+            cache: false
+        - figures/clf_delta_r_seed${item}.pdf:
+            cache: false
+        - figures/clf_rewards_seed${item}.png:
+            cache: false
+        - figures/clf_rewards_seed${item}.pdf:
+            cache: false
+      metrics:
+        - metrics/clf_seed${item}.json:
+            cache: false
+  cfb:
+    cmd: python -m cfb_lib.run_notebook notebooks/04_cfb_evaluation.py reports/04_cfb_evaluation.ipynb --sections runtime env contexts evaluation cfb classifiers fb seeds train_tasks
+    deps:
+      - notebooks/04_cfb_evaluation.py
+      - cfb_lib/cfb.py
+      - cfb_lib/fb.py
+      - cfb_lib/classifiers.py
+      - cfb_lib/evaluation.py
+      - data/datasets
+      - data/models/fb
+      - data/models/clf
+    params:
+      - runtime
+      - env
+      - contexts
+      - evaluation
+      - cfb
+      - classifiers
+      - fb
+      - seeds
+      - train_tasks
+    outs:
+      - reports/04_cfb_evaluation.ipynb:
+          cache: false
+      - figures/cfb_trajectories.png:
+          cache: false
+      - figures/cfb_trajectories.pdf:
+          cache: false
+    metrics:
+      - metrics/cfb_returns.json:
+          cache: false
+      - metrics/cfb_ablation.json:
+          cache: false
+  td7:
+    foreach: ${seeds}
+    do:
+      cmd: python -m cfb_lib.run_notebook notebooks/05_td7_oracle.py reports/05_td7_seed${item}.ipynb --sections runtime env contexts evaluation td7 train_tasks -p seed ${item}
+      deps:
+        - notebooks/05_td7_oracle.py
+        - cfb_lib/td7.py
+        - cfb_lib/evaluation.py
+        - data/datasets
+      params:
+        - runtime
+        - env
+        - contexts
+        - evaluation
+        - td7
+        - train_tasks
+      outs:
+        - data/models/td7/seed${item}
+        - reports/05_td7_seed${item}.ipynb:
+            cache: false
+        - figures/td7_curves_seed${item}.png:
+            cache: false
+        - figures/td7_curves_seed${item}.pdf:
+            cache: false
+        - figures/td7_rollouts_seed${item}.png:
+            cache: false
+        - figures/td7_rollouts_seed${item}.pdf:
+            cache: false
+      metrics:
+        - metrics/td7/seed${item}.json:
+            cache: false
+      plots:
+        - metrics/td7/seed${item}_curves.csv:
+            cache: false
+  results:
+    cmd: python -m cfb_lib.run_notebook notebooks/06_results.py reports/06_results.ipynb --sections env contexts evaluation seeds train_tasks
+    deps:
+      - notebooks/06_results.py
+      - cfb_lib/evaluation.py
+      - cfb_lib/planner.py
+      - metrics/cfb_returns.json
+      - metrics/td7
+    params:
+      - env
+      - contexts
+      - evaluation
+      - seeds
+      - train_tasks
+    outs:
+      - reports/06_results.ipynb:
+          cache: false
+      - results/table1.csv:
+          cache: false
+      - results/table1.md:
+          cache: false
+      - results/table1.tex:
+          cache: false
+      - results/prob_improvement.csv:
+          cache: false
+      - figures/table1_intervals.png:
+          cache: false
+      - figures/table1_intervals.pdf:
+          cache: false
+    metrics:
+      - metrics/results.json:
+          cache: false

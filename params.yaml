@@ -53,3 +53,81 @@ data:
   random_baseline_steps: -1
   exorl_dir: null        # folder of ExORL's point_mass_maze/rnd/buffer to use as the train dataset
   device: auto
+
+seeds: [0, 1]            # seeds of FB, classifiers and TD7 (the paper: 5)
+train_tasks: [reach_top_left, reach_top_right, reach_bottom_right]  # train-context rows of Table 1
+
+evaluation:
+  rollouts: 10           # episodes per (method, seed, context, task)
+  bootstrap_reps: 50000
+  bootstrap_seed: 0
+  eval_seed: 10000       # environment seed of the first evaluation episode
+  curve_rollouts: 5      # episodes per task of the periodic evaluations in learning curves
+
+fb:                      # Forward-Backward (paper: Table 3 = profiles/paper.yaml); reduced widths and steps
+  arch:
+    z_dim: 100
+    preprocessor_hidden_dim: 256
+    preprocessor_hidden_layers: 2
+    preprocessor_output_dim: 256
+    f_hidden_dim: 256
+    f_hidden_layers: 2
+    b_hidden_dim: 256
+    b_hidden_layers: 3
+    actor_hidden_dim: 256
+    actor_hidden_layers: 2
+  lr: 0.0001
+  batch_size: 256
+  discount: 0.99
+  tau: 0.01
+  ortho_coef: 1.0
+  z_mix_ratio: 0.5
+  policy_noise: 0.2
+  noise_clip: 0.3
+  num_steps: 30000
+  inference_labels: 10000
+  log_every: 500
+  eval_every: 5000
+  checkpoint_every: 5000
+  bf16: false
+  device: auto
+
+classifiers:             # DARC context classifiers (Table 2)
+  hidden: 256
+  layers: 2
+  lr: 0.0003
+  batch_size: 256
+  num_steps: 10000
+  max_train_transitions: 1000000
+  noise_std: 1.0         # in standardised units (see docs/deviations.md)
+  standardize: true
+  device: auto
+  log_every: 100
+
+cfb:
+  delta_r_scale: 1.0
+  ablation_context: top_middle
+  ablation_noise: [0.0, 0.1, 1.0]
+  ablation_steps: 3000
+  ablation_labels: [1000, 10000, 100000]
+
+td7:                     # offline TD7 oracle (Table 4 = profiles/paper.yaml); reduced widths and steps
+  batch_size: 256
+  discount: 0.99
+  target_update_every: 250
+  target_policy_noise: 0.2
+  noise_clip: 0.5
+  policy_freq: 2
+  alpha: 0.4
+  min_priority: 1.0
+  bc_lambda: 0.1
+  zs_dim: 128
+  enc_hidden: 128
+  critic_hidden: 128
+  actor_hidden: 128
+  lr: 0.0003
+  num_steps: 12000
+  log_every: 500
+  eval_every: 3000
+  checkpoint_every: 3000
+  device: auto

@@ -16,10 +16,14 @@ which is exactly vanilla FB; no classifier is trained against the train context 
 
 from __future__ import annotations
 
-from typing import Any, Protocol
+import dataclasses
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 import torch
+
+if TYPE_CHECKING:
+    from cfb_lib.data import Dataset
 
 
 class TaskInferenceModel(Protocol):
@@ -94,3 +98,40 @@ def infer_task(model: TaskInferenceModel, next_obs: np.ndarray, rewards: np.ndar
     with torch.no_grad():
         z = model.infer_z(torch.as_tensor(s2, device=device), torch.as_tensor(used, device=device))
     return z, used
+
+
+@dataclasses.dataclass
+class CFBConfig:
+    """The CFB evaluation stage: which tasks, and the ablation on one test context."""
+
+    delta_r_scale: float = 1.0
+    """weight of Δr in r + scale * Δr (the paper: 1)"""
+    ablation_context: str = "top_middle"
+    """test context of the ablation"""
+    ablation_noise: list[float] = dataclasses.field(default_factory=lambda: [0.0, 0.1, 1.0])
+    """classifier input-noise stds of the ablation"""
+    ablation_steps: int = 10_000
+    """classifier updates of each ablation run"""
+    ablation_labels: list[int] = dataclasses.field(default_factory=lambda: [1_000, 10_000, 100_000])
+    """numbers of labelled transitions K of the ablation"""
+
+    def __post_init__(self) -> None:
+        if self.ablation_steps <= 0 or any(k <= 0 for k in self.ablation_labels):
+            raise ValueError("cfb.ablation_steps and cfb.ablation_labels must be positive")
+
+
+def inference_labels(train: "Dataset", k: int, seed: int) -> "Dataset":
+    """The K train-context transitions labelled for z inference: a seeded uniform sample per FB seed."""
+    from cfb_lib import data
+
+    return data.subsample(train, min(k, len(train)), seed=seed)
+
+
+def task_policy(model, labels: "Dataset", task: str, env_cfg, classifier=None, delta_r_scale: float = 1.0):
+    """π_z for `task`: z inferred from `labels` with the task reward (FB) or reward + Δr (CFB, with a classifier)."""
+    from cfb_lib import fb
+
+    z, _ = infer_task(model, labels.next_observation, labels.rewards(task, env_cfg.reward, env_cfg.dense_margin),
+                      classifier=classifier, obs=labels.observation, actions=labels.action,
+                      delta_r_scale=delta_r_scale)
+    return fb.make_policy(model, z)

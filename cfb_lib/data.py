@@ -312,3 +312,13 @@ def collect_cached(context: envs.Context, steps: int, cfg: DataConfig, cache_dir
     ds = collect(context, steps, cfg.n_envs, cfg.seed, agent, cfg.rnd, cfg.device, progress)
     save_dataset(path, ds)
     return ds
+
+
+def binned_mean(xy: np.ndarray, values: np.ndarray, cell: float) -> np.ndarray:
+    """[ny, nx] mean of `values` [n] over positions xy [n, 2] binned on `envs.grid_centers(cell)` (NaN if empty)."""
+    n = len(envs.grid_centers(cell)[0])
+    iy, ix = envs.cells_of(xy, cell)
+    s, c = np.zeros((n, n)), np.zeros((n, n))
+    np.add.at(s, (iy, ix), values)
+    np.add.at(c, (iy, ix), 1)
+    return np.where(c > 0, s / np.maximum(c, 1), np.nan)

@@ -293,28 +293,44 @@ def make(context: str | Context = "train", task: str = "reach_top_left", seed: i
 class VectorEnv:
     """N maze environments stepped side by side (same context and task, seeds seed, seed+1, ...).
 
-    All episodes last exactly 1000 steps, so the N episodes start and end together.
+    Resets go through each dm_control Environment (the task's seeded spawn); steps call
+    `physics.set_control` and `physics.step` directly, which is exactly what `Environment.step` does for
+    this task, without its per-step Python bookkeeping (observation dicts, reward, time-limit checks).
+    The reward is the vectorised `reward`, identical to the task's. All episodes last exactly 1000 steps,
+    so the N episodes start and end together. A test checks equality with `Environment.step`.
     """
 
     def __init__(self, context: str | Context, task: str = "reach_top_left", n: int = 8, seed: int = 0,
                  reward: str = "dense", margin: float = DEFAULT_DENSE_MARGIN, params: dict | None = None):
         ctx = get_context(context, params)
-        self.context, self.task = ctx, task
+        self.context, self.task, self.reward_kind, self.margin = ctx, task, reward, margin
         self.envs = [make(ctx, task, seed=seed + i, reward=reward, margin=margin) for i in range(n)]
+        self.t = 0
 
     def __len__(self) -> int:
         return len(self.envs)
 
+    def _obs(self) -> np.ndarray:
+        return np.stack([np.concatenate([e.physics.data.qpos, e.physics.data.qvel]) for e in self.envs]).astype(
+            np.float32)
+
     def reset(self) -> np.ndarray:
         """Observations [n, 4] float32 after a reset of every environment."""
-        return np.stack([e.reset().observation["observations"] for e in self.envs])
+        for e in self.envs:
+            e.reset()
+        self.t = 0
+        return self._obs()
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
         """Step each env with actions [n, 2]: (next observations [n, 4], rewards [n], episode over)."""
-        ts = [e.step(a) for e, a in zip(self.envs, np.asarray(actions, dtype=np.float64))]
-        obs = np.stack([t.observation["observations"] for t in ts])
-        rew = np.array([t.reward for t in ts], dtype=np.float64)
-        return obs, rew, ts[0].last()
+        actions = np.asarray(actions, dtype=np.float64)
+        for e, a in zip(self.envs, actions):
+            e.physics.set_control(a)
+            e.physics.step()
+        self.t += 1
+        obs = self._obs()
+        rew = reward(self.task, obs, actions, self.reward_kind, self.margin)
+        return obs, rew, self.t >= EPISODE_STEPS
 
     def physics_states(self) -> np.ndarray:
         """[n, 4] float64 physics states (qpos x, y, qvel x, y)."""

@@ -46,6 +46,8 @@ class EvalConfig:
     """random state of the bootstrap (fixed, so tables are reproducible byte for byte)"""
     eval_seed: int = 10_000
     """first environment seed of evaluation episodes (spawns differ from training data)"""
+    curve_rollouts: int = 5
+    """episodes per task of the periodic evaluations during training (learning curves)"""
 
     def __post_init__(self) -> None:
         if self.rollouts <= 0 or self.bootstrap_reps <= 0:
@@ -119,4 +121,32 @@ def probability_of_improvement(x: np.ndarray, y: np.ndarray, reps: int = 50_000,
     point, interval = rly.get_interval_estimates(
         {"p": (x, y)}, metrics.probability_of_improvement, reps=reps,
         random_state=np.random.RandomState(seed))
-    return float(point["p"]), float(interval["p"][0]), float(interval["p"][1])
+    lo, hi = np.ravel(interval["p"])  # interval is [[low], [high]]
+    return float(point["p"]), float(lo), float(hi)
+
+
+def evaluate_tasks(policy_for: Callable[[str], Policy], context: str | envs.Context, tasks: Sequence[str],
+                   episodes: int, seed: int, env_cfg: EnvConfig) -> dict[str, np.ndarray]:
+    """Per-episode returns {task: [episodes]} of the policy `policy_for(task)` on each task in `context`."""
+    return {t: evaluate(policy_for(t), context, t, episodes, seed, env_cfg.reward, env_cfg.dense_margin)
+            for t in tasks}
+
+
+TABLE_COLUMNS = ["context", "task", "method", "iqm", "ci_low", "ci_high", "n_runs", "n_seeds", "iqm_seed_mean"]
+
+
+def summarize(returns, reps: int = 50_000, seed: int = 0):
+    """Table-1 rows from per-episode returns (a DataFrame with method, context, task, seed, return).
+
+    Per (context, task, method): the IQM over all seeds x rollouts with a 95 % stratified-bootstrap CI
+    (rliable), and, as in the paper's text, the mean over seeds of each seed's IQM.
+    """
+    import pandas as pd
+
+    rows = []
+    for (context, task, method), g in returns.groupby(["context", "task", "method"], sort=False):
+        point, lo, hi = iqm_ci(g["return"].to_numpy(), reps, seed)
+        rows.append({"context": context, "task": task, "method": method, "iqm": point, "ci_low": lo, "ci_high": hi,
+                     "n_runs": len(g), "n_seeds": g["seed"].nunique(),
+                     "iqm_seed_mean": float(g.groupby("seed")["return"].apply(iqm).mean())})
+    return pd.DataFrame(rows, columns=TABLE_COLUMNS)

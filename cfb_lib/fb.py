@@ -151,9 +151,19 @@ class FBConfig:
 # ----------------------------------------------------------------------------------------------------------
 
 
+class LayerNorm32(nn.LayerNorm):
+    """LayerNorm computed in fp32 (with the Tanh after it) also under bf16 autocast, as CUDA autocast does.
+
+    CPU autocast would run it, and the Tanh, in bf16: less precise and, for Tanh, 5x slower on this CPU.
+    """
+
+    def forward(self, x: Tensor) -> Tensor:
+        return super().forward(x.float())
+
+
 def mlp(in_dim: int, hidden_dim: int, hidden_layers: int, out_dim: int, *, out_relu: bool = False) -> nn.Sequential:
     """Linear -> LayerNorm -> Tanh, then (hidden_layers - 1) x [Linear -> ReLU], then a Linear output."""
-    layers: list[nn.Module] = [nn.Linear(in_dim, hidden_dim), nn.LayerNorm(hidden_dim), nn.Tanh()]
+    layers: list[nn.Module] = [nn.Linear(in_dim, hidden_dim), LayerNorm32(hidden_dim), nn.Tanh()]
     for _ in range(hidden_layers - 1):
         layers += [nn.Linear(hidden_dim, hidden_dim), nn.ReLU(inplace=True)]
     layers.append(nn.Linear(hidden_dim, out_dim))
@@ -532,37 +542,41 @@ def train(cfg: FBConfig, data: dict[str, np.ndarray], out_dir, *, eval_fn: Calla
                              for i, name in enumerate(LOSS_NAMES) if steps[i] >= 0)
             raise FloatingPointError(f"FB training diverged: non-finite loss ({what}); lower lr or check the data")
 
+    if stop_after is not None and stop_after < 1:
+        raise ValueError(f"stop_after must be >= 1, got {stop_after}")
     end = cfg.num_steps if stop_after is None else min(cfg.num_steps, stop_after)
     bar = tqdm(total=cfg.num_steps, initial=step, disable=not progress, desc="FB", dynamic_ncols=True)
     model = agent.model
-    while step < end:
-        idx = torch.randint(n_data, (cfg.batch_size,), generator=gen, device=device)  # [batch]
-        losses = agent.update(ds["observation"][idx], ds["action"][idx], ds["next_observation"][idx], gen)
-        step += 1
-        new_bad = ~torch.isfinite(losses) & (bad_step < 0)
-        bad_step.masked_fill_(new_bad, step)
-        bad_value.copy_(torch.where(new_bad, losses, bad_value))
-        loss_sum += losses
-        loss_count += 1
-        bar.update(1)
+    try:
+        while step < end:
+            idx = torch.randint(n_data, (cfg.batch_size,), generator=gen, device=device)  # [batch]
+            losses = agent.update(ds["observation"][idx], ds["action"][idx], ds["next_observation"][idx], gen)
+            step += 1
+            new_bad = ~torch.isfinite(losses) & (bad_step < 0)
+            bad_step.masked_fill_(new_bad, step)
+            bad_value.copy_(torch.where(new_bad, losses, bad_value))
+            loss_sum += losses
+            loss_count += 1
+            bar.update(1)
 
-        row = {}
-        if step % cfg.log_every == 0 or step == cfg.num_steps:
-            check_finite()
-            row.update(zip(LOSS_NAMES, (loss_sum / loss_count).tolist()))
-            loss_sum.zero_()
-            loss_count = 0
-            bar.set_postfix({k[:-5]: f"{v:.3g}" for k, v in row.items()})
-        if eval_fn is not None and cfg.eval_every and step % cfg.eval_every == 0:
-            with torch.no_grad():
-                row.update({k: float(v) for k, v in eval_fn(model, step).items()})
-        if row:
-            curve.append({"step": step, **row})
-            write_curve(out_dir / "curve.csv", curve)
-        if (cfg.checkpoint_every and step % cfg.checkpoint_every == 0) or step == end:
-            check_finite()
-            checkpoint()
-    bar.close()
+            row = {}
+            if step % cfg.log_every == 0 or step == cfg.num_steps:
+                check_finite()
+                row.update(zip(LOSS_NAMES, (loss_sum / loss_count).tolist()))
+                loss_sum.zero_()
+                loss_count = 0
+                bar.set_postfix({k[:-5]: f"{v:.3g}" for k, v in row.items()})
+            if eval_fn is not None and cfg.eval_every and step % cfg.eval_every == 0:
+                with torch.no_grad():
+                    row.update({k: float(v) for k, v in eval_fn(model, step).items()})
+            if row:
+                curve.append({"step": step, **row})
+                write_curve(out_dir / "curve.csv", curve)
+            if (cfg.checkpoint_every and step % cfg.checkpoint_every == 0) or step == end:
+                check_finite()
+                checkpoint()
+    finally:
+        bar.close()
 
     if step >= cfg.num_steps:
         if not (out_dir / "curve.csv").exists():

@@ -78,3 +78,10 @@ def savefig(fig: matplotlib.figure.Figure, name: str, folder: str | os.PathLike 
         os.replace(tmp, path)
         paths.append(path)
     return paths
+
+
+def field(ax: matplotlib.axes.Axes, grid: np.ndarray, cell: float, vmin: float, vmax: float, cmap: str = "RdBu"):
+    """Show a [ny, nx] field (NaN = no data) over the joint range with a diverging colour map."""
+    r = envs.JOINT_RANGE
+    return ax.imshow(np.ma.masked_invalid(grid), origin="lower", extent=(-r, r, -r, r), cmap=cmap, vmin=vmin,
+                     vmax=vmax, interpolation="nearest", zorder=1)

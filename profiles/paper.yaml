@@ -4,3 +4,24 @@ data:
   test_steps: 5000000    # "an RND agent for 5 million timesteps" (Appendix A.2)
   n_envs: 16
   rnd: {hidden: 1024, rnd_hidden: 1024, rnd_rep_dim: 512, batch_size: 1024, update_every: 2, seed_steps: 4000}
+seeds: [0, 1, 2, 3, 4]
+fb:                      # Table 3 (batch 512, d = 100 and gamma = 0.99 for the maze, 1M updates)
+  arch: {z_dim: 100, preprocessor_hidden_dim: 1024, preprocessor_hidden_layers: 2, preprocessor_output_dim: 512,
+         f_hidden_dim: 1024, f_hidden_layers: 2, b_hidden_dim: 256, b_hidden_layers: 3, actor_hidden_dim: 1024,
+         actor_hidden_layers: 2}
+  batch_size: 512
+  num_steps: 1000000
+  log_every: 1000
+  eval_every: 20000
+  checkpoint_every: 20000
+classifiers: {num_steps: 10000}
+cfb: {ablation_steps: 10000}
+td7:                     # Table 4
+  zs_dim: 256
+  enc_hidden: 256
+  critic_hidden: 256
+  actor_hidden: 256
+  num_steps: 1000000
+  log_every: 1000
+  eval_every: 5000
+  checkpoint_every: 50000

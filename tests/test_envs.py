@@ -194,3 +194,24 @@ def test_straight_line_loses_half_of_planner_in_test_contexts():
         line = evaluation.evaluate(planner.straight_line(ctx.task), ctx, ctx.task, episodes=6)
         assert plan.mean() > 300, name
         assert line.mean() <= 0.5 * plan.mean(), name
+
+
+def test_vector_env_equals_dm_control_environment_step():
+    actions = np.random.default_rng(1).uniform(-1, 1, size=(1000, 3, 2))
+    venv = envs.VectorEnv("top_left", "reach_top_left", n=3, seed=5)
+    obs = [venv.reset()]
+    rews, lasts = [], []
+    for a in actions:
+        o, r, last = venv.step(a)
+        obs.append(o), rews.append(r), lasts.append(last)
+    assert lasts[-1] and not any(lasts[:-1])
+    for i in range(3):
+        env = envs.make("top_left", "reach_top_left", seed=5 + i)
+        ref = [env.reset().observation["observations"]]
+        ref_r = []
+        for a in actions[:, i]:
+            ts = env.step(a)
+            ref.append(ts.observation["observations"]), ref_r.append(ts.reward)
+        assert ts.last()
+        np.testing.assert_array_equal(np.array(obs)[:, i], np.array(ref))
+        np.testing.assert_allclose(np.array(rews)[:, i], ref_r, rtol=1e-4, atol=1e-12)

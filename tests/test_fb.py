@@ -94,8 +94,8 @@ def test_actor_loss_and_smoothing():
 
 def test_mlp_first_layer_layernorm_tanh():
     net = fb.mlp(5, 16, 3, 4)
-    kinds = [type(m) for m in net]
-    assert kinds == [nn.Linear, nn.LayerNorm, nn.Tanh, nn.Linear, nn.ReLU, nn.Linear, nn.ReLU, nn.Linear]
+    kinds = [nn.Linear, nn.LayerNorm, nn.Tanh, nn.Linear, nn.ReLU, nn.Linear, nn.ReLU, nn.Linear]
+    assert len(net) == len(kinds) and all(isinstance(m, k) for m, k in zip(net, kinds))
 
 
 def test_paper_sizes():

@@ -100,15 +100,18 @@ def smoke_repo(tmp_path_factory):
 @pytest.mark.slow
 def test_smoke_pipeline_executes_every_notebook(smoke_repo):
     smoke_repo, before = smoke_repo
+    seeds = config.load_params(smoke_repo / "params.yaml")["seeds"]
     for name, stage in stages().items():
         argv = stage_command(stage)
         out = argv[argv.index("cfb_lib.run_notebook") + 2]
-        if "${" in out:  # foreach stages: one executed notebook per item
-            continue
-        nb = json.loads((smoke_repo / out).read_text())
-        errors = [o for c in nb["cells"] if c["cell_type"] == "code" for o in c.get("outputs", [])
-                  if o.get("output_type") == "error"]
-        assert not errors, (name, errors[:1])
+        for item in seeds if "${item}" in out else [None]:  # foreach stages: one notebook per seed
+            nb = json.loads((smoke_repo / out.replace("${item}", str(item))).read_text())
+            errors = [o for c in nb["cells"] if c["cell_type"] == "code" for o in c.get("outputs", [])
+                      if o.get("output_type") == "error"]
+            assert not errors, (name, errors[:1])
+    table = (smoke_repo / "results/table1.csv").read_text().splitlines()
+    assert table[0] == "context,task,method,iqm,ci_low,ci_high,n_runs,n_seeds,iqm_seed_mean"
+    assert len(table) == 1 + 6 * 4  # six (context, task) rows x FB, CFB, TD7, planner
     data = json.loads((smoke_repo / "metrics/data.json").read_text())
     smoke = yaml.safe_load((ROOT / "profiles/smoke.yaml").read_text())["data"]
     assert data["transitions"]["train"] >= smoke["train_steps"]

@@ -1,0 +1,131 @@
+# ---
+# jupyter:
+#   jupytext:
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+# ---
+
+# %% [markdown]
+# # 4. Contextual FB vs FB under changed dynamics
+#
+# The `cfb` stage. For every seed, the K train-context transitions used for z inference are relabelled
+# with r + Δr, using the classifiers of that test context and seed, and z is inferred by Eq. 3 with the FB
+# model of the same seed (CFB). Vanilla FB uses r alone. Both policies are rolled out in the test context
+# on its task, `evaluation.rollouts` episodes per seed, from the same spawns. In the train context
+# Δr = 0 by definition, so FB and CFB are the same policy there (the paper's note under Table 1).
+
+# %% tags=["parameters"]
+runtime = None
+env = None
+contexts = None
+evaluation = None
+cfb = None
+classifiers = None
+fb = None
+seeds = None
+train_tasks = None
+progress = True
+
+# %%
+import dataclasses
+
+import matplotlib.pyplot as plt
+import numpy as np
+import pandas as pd
+
+from cfb_lib import cfb as cfb_lib, classifiers as clf_lib, common, config, data, envs, evaluation as ev, plots
+from cfb_lib import fb as fb_lib
+
+P = config.fill(runtime=runtime, env=env, contexts=contexts, evaluation=evaluation, cfb=cfb,
+                classifiers=classifiers, fb=fb, seeds=seeds,
+                train_tasks=train_tasks)
+common.setup_torch(config.from_dict(common.RuntimeConfig, P["runtime"], "runtime"))
+ENV = config.from_dict(ev.EnvConfig, P["env"], "env")
+EVAL = config.from_dict(ev.EvalConfig, P["evaluation"], "evaluation")
+CFB = config.from_dict(cfb_lib.CFBConfig, P["cfb"], "cfb")
+SEEDS = list(P["seeds"])
+CONTEXTS = envs.load_contexts({"contexts": P["contexts"]})
+TEST = [c for c in CONTEXTS.values() if c.name != "train"]
+TRAIN = data.load_dataset("data/datasets/train.npz")
+models = {s: fb_lib.load_model(f"data/models/fb/seed{s}.pt") for s in SEEDS}
+clfs = {(c.name, s): clf_lib.load_classifier(f"data/models/clf/seed{s}/{c.name}.pt") for c in TEST for s in SEEDS}
+
+
+K = config.from_dict(fb_lib.FBConfig, P["fb"], "fb").inference_labels
+LABELS = {s: cfb_lib.inference_labels(TRAIN, K, s) for s in SEEDS}  # the same samples as in the fb stage
+
+
+def policy(seed, task, classifier=None, labels=None):
+    return cfb_lib.task_policy(models[seed], LABELS[seed] if labels is None else labels, task, ENV, classifier,
+                               CFB.delta_r_scale)
+
+
+# %% [markdown]
+# ## Returns
+
+# %%
+records = []
+for s in SEEDS:
+    for task in P["train_tasks"]:  # train context: Δr = 0, CFB = FB
+        r = ev.evaluate(policy(s, task), "train", task, EVAL.rollouts, EVAL.eval_seed, ENV.reward, ENV.dense_margin)
+        records += ev.return_records("FB", "train", task, s, r) + ev.return_records("CFB", "train", task, s, r)
+    for ctx in TEST:
+        for name, clf in (("FB", None), ("CFB", clfs[(ctx.name, s)])):
+            r = ev.evaluate(policy(s, ctx.task, clf), ctx, ctx.task, EVAL.rollouts, EVAL.eval_seed, ENV.reward,
+                            ENV.dense_margin)
+            records += ev.return_records(name, ctx.name, ctx.task, s, r)
+returns = pd.DataFrame(records)
+summary = returns.groupby(["context", "task", "method"])["return"].agg(
+    iqm=ev.iqm, mean="mean", n="count").unstack("method")
+summary.round(1)
+
+# %% [markdown]
+# ## Trajectories: FB runs into the obstacle, CFB goes round it
+
+# %%
+fig, axes = plt.subplots(1, len(TEST), figsize=(3.1 * len(TEST), 3.1))
+s0 = SEEDS[0]
+for ax, ctx in zip(np.atleast_1d(axes), TEST):
+    plots.draw_maze(ax, ctx, ctx.task, title=f"{plots.context_title(ctx.name)} ({ctx.task})")
+    for name, clf, color in (("FB", None, "#e67e22"), ("CFB", clfs[(ctx.name, s0)], "#8e44ad")):
+        out = ev.rollout(policy(s0, ctx.task, clf), ctx, ctx.task, 5, EVAL.eval_seed, ENV.reward, ENV.dense_margin,
+                         record=True)
+        plots.trajectories(ax, out["obs"][..., :2], color, label=f"{name} ({out['returns'].mean():.0f})")
+    ax.legend(fontsize=7, loc="lower left")
+fig.tight_layout()
+plots.savefig(fig, "cfb_trajectories")
+plt.show()
+
+# %% [markdown]
+# ## Ablation on one test context
+#
+# Classifier input noise σ ∈ {0, 0.1, 1}, with and without standardisation, and the number of labelled
+# transitions K used for z inference (seed 0 model; classifiers retrained with `cfb.ablation_steps`).
+
+# %%
+actx = CONTEXTS[CFB.ablation_context]
+ainf = data.load_dataset(f"data/datasets/{actx.name}_inference.npz")
+base = config.from_dict(clf_lib.ClassifierConfig, {**P["classifiers"], "seed": s0}, "classifiers")
+abl = []
+for std in CFB.ablation_noise:
+    for standardize in (True, False):
+        cfg = dataclasses.replace(base, noise_std=std, standardize=standardize, num_steps=CFB.ablation_steps)
+        clf, m = clf_lib.train_classifiers(cfg, TRAIN.arrays(), ainf.arrays(), progress=False)
+        r = ev.evaluate(policy(s0, actx.task, clf), actx, actx.task, EVAL.rollouts, EVAL.eval_seed, ENV.reward,
+                        ENV.dense_margin)
+        abl.append({"noise_std": std, "standardize": standardize, "labels": K,
+                    "heldout_acc_trans": m["heldout_acc_trans"], "cfb_iqm": ev.iqm(r), "cfb_mean": float(r.mean())})
+for k in CFB.ablation_labels:
+    lab = cfb_lib.inference_labels(TRAIN, k, s0)
+    for name, clf in (("FB", None), ("CFB", clfs[(actx.name, s0)])):
+        r = ev.evaluate(policy(s0, actx.task, clf, lab), actx, actx.task, EVAL.rollouts, EVAL.eval_seed,
+                        ENV.reward, ENV.dense_margin)
+        abl.append({"method": name, "labels": len(lab), "noise_std": base.noise_std, "standardize": base.standardize,
+                    "cfb_iqm" if name == "CFB" else "fb_iqm": ev.iqm(r)})
+ablation = pd.DataFrame(abl)
+ablation.round(3)
+
+# %%
+common.write_json("metrics/cfb_returns.json", {"returns": records, "seeds": SEEDS, "rollouts": EVAL.rollouts})
+common.write_json("metrics/cfb_ablation.json", {"context": actx.name, "rows": ablation.to_dict("records")})

@@ -1,0 +1,110 @@
+# ---
+# jupyter:
+#   jupytext:
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+# ---
+
+# %% [markdown]
+# # 5. The oracle: offline TD7 on each context's own data
+#
+# The `td7` stage, one run per seed (`dvc repro td7@0`). TD7 (Fujimoto et al., 2023; the paper's
+# Appendix B.3, Table 4) is trained offline on a context's full exploration dataset labelled with that
+# context's task reward: one oracle per test context (with its task) and one per train-context task of
+# Table 1. It sees test-context data with rewards, which FB and CFB never do, so it is an upper reference.
+# Checkpoints resume after an interruption, as for FB.
+
+# %% tags=["parameters"]
+runtime = None
+env = None
+contexts = None
+evaluation = None
+td7 = None
+train_tasks = None
+seed = 0  # TD7 seed (the DVC stage td7@<seed>)
+progress = True
+
+# %%
+import time
+
+import matplotlib.pyplot as plt
+import numpy as np
+import pandas as pd
+
+from cfb_lib import common, config, data, envs, evaluation as ev, plots
+from cfb_lib import td7 as td7_lib
+
+P = config.fill(runtime=runtime, env=env, contexts=contexts, evaluation=evaluation, td7=td7,
+                train_tasks=train_tasks)
+common.setup_torch(config.from_dict(common.RuntimeConfig, P["runtime"], "runtime"))
+ENV = config.from_dict(ev.EnvConfig, P["env"], "env")
+EVAL = config.from_dict(ev.EvalConfig, P["evaluation"], "evaluation")
+CFG = config.from_dict(td7_lib.TD7Config, {**P["td7"], "seed": seed}, "td7")
+CONTEXTS = envs.load_contexts({"contexts": P["contexts"]})
+RUNS = [(c.name, c.task) for c in CONTEXTS.values() if c.name != "train"]
+RUNS += [("train", envs.check_task(t)) for t in P["train_tasks"]]
+pd.DataFrame(RUNS, columns=["context", "task"])
+
+# %% [markdown]
+# ## Training
+#
+# Rewards r(s', a) of the run's task (the `env.reward` reward) label every transition; `not_done` = 1
+# everywhere (episodes end by time limit only).
+
+# %%
+records, curves, seconds = [], [], {}
+for ctx_name, task in RUNS:
+    ds = data.load_dataset(f"data/datasets/{ctx_name}.npz")
+    arrays = {k: ds.arrays()[k] for k in ("observation", "action", "next_observation")}
+    arrays["reward"] = ds.rewards(task, ENV.reward, ENV.dense_margin)
+
+    def eval_fn(agent, step, ctx_name=ctx_name, task=task):
+        r = ev.evaluate(td7_lib.make_policy(agent), CONTEXTS[ctx_name], task, EVAL.curve_rollouts,
+                        EVAL.eval_seed + 1_000_000, ENV.reward, ENV.dense_margin)
+        return {"return": float(np.mean(r))}
+
+    run_dir = f"data/checkpoints/td7_{ctx_name}_{task}_seed{seed}_{data.config_hash([config.to_dict(CFG), len(ds)])}"
+    t0 = time.perf_counter()
+    agent = td7_lib.train(CFG, arrays, run_dir, eval_fn=eval_fn, progress=progress)
+    seconds[f"{ctx_name}/{task}"] = round(time.perf_counter() - t0, 1)
+    td7_lib.save_agent(agent, f"data/models/td7/seed{seed}/{ctx_name}_{task}.pt")
+    curve = pd.read_csv(f"{run_dir}/curve.csv").assign(context=ctx_name, task=task)
+    curves.append(curve)
+    r = ev.evaluate(td7_lib.make_policy(agent), CONTEXTS[ctx_name], task, EVAL.rollouts, EVAL.eval_seed,
+                    ENV.reward, ENV.dense_margin)
+    records += ev.return_records("TD7", ctx_name, task, seed, r)
+curves = pd.concat(curves, ignore_index=True)
+common.atomic_write_text(f"metrics/td7/seed{seed}_curves.csv", curves.to_csv(index=False))
+returns = pd.DataFrame(records)
+returns.groupby(["context", "task"])["return"].agg(iqm=ev.iqm, mean="mean", n="count").round(1)
+
+# %%
+fig, axes = plt.subplots(1, 2, figsize=(10, 3.2))
+for (ctx_name, task), g in curves.groupby(["context", "task"], sort=False):
+    label = f"{ctx_name} / {task}"
+    axes[0].plot(g.step, g.critic_loss, label=label)
+    e = g.dropna(subset=["return"])
+    axes[1].plot(e.step, e["return"], marker="o", ms=3, label=label)
+axes[0].set(xlabel="update", ylabel="critic loss", yscale="log", title=f"TD7 (seed {seed})")
+axes[1].set(xlabel="update", ylabel=f"return ({EVAL.curve_rollouts} episodes)", ylim=(0, 1000))
+axes[1].legend(fontsize=6)
+fig.tight_layout()
+plots.savefig(fig, f"td7_curves_seed{seed}")
+plt.show()
+
+# %%
+fig, axes = plt.subplots(1, len(RUNS), figsize=(2.6 * len(RUNS), 2.8))
+for ax, (ctx_name, task) in zip(np.atleast_1d(axes), RUNS):
+    agent = td7_lib.load_agent(f"data/models/td7/seed{seed}/{ctx_name}_{task}.pt")
+    out = ev.rollout(td7_lib.make_policy(agent), CONTEXTS[ctx_name], task, 5, EVAL.eval_seed, ENV.reward,
+                     ENV.dense_margin, record=True)
+    plots.draw_maze(ax, CONTEXTS[ctx_name], task, title=f"{plots.context_title(ctx_name)}\n{task}")
+    plots.trajectories(ax, out["obs"][..., :2], "#16a085")
+fig.tight_layout()
+plots.savefig(fig, f"td7_rollouts_seed{seed}")
+plt.show()
+
+# %%
+common.write_json(f"metrics/td7/seed{seed}.json", {"seed": seed, "num_steps": CFG.num_steps,
+                                                   "train_seconds_this_call": seconds, "returns": records})

@@ -1,0 +1,125 @@
+# ---
+# jupyter:
+#   jupytext:
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+# ---
+
+# %% [markdown]
+# # 6. Table 1: FB, CFB and the TD7 oracle under changed dynamics
+#
+# The `results` stage. It reads the per-episode returns written by the `cfb` and `td7` stages, adds the
+# scripted shortest-path planner of the data stage on the same spawns, and computes, per (context, task,
+# method), the interquartile mean over seeds × rollouts with a 95 % stratified bootstrap confidence
+# interval (rliable; reps and random state from `evaluation`, so the table is the same byte for byte on
+# every run). It writes `results/table1.{csv,md,tex}` and an interval plot, and puts the paper's numbers
+# beside ours.
+
+# %% tags=["parameters"]
+env = None
+contexts = None
+evaluation = None
+seeds = None
+train_tasks = None
+
+# %%
+import matplotlib.pyplot as plt
+import numpy as np
+import pandas as pd
+
+from cfb_lib import common, config, envs, evaluation as ev, planner, plots
+
+P = config.fill(env=env, contexts=contexts, evaluation=evaluation, seeds=seeds, train_tasks=train_tasks)
+ENV = config.from_dict(ev.EnvConfig, P["env"], "env")
+EVAL = config.from_dict(ev.EvalConfig, P["evaluation"], "evaluation")
+CONTEXTS = envs.load_contexts({"contexts": P["contexts"]})
+ROWS = [("train", t) for t in P["train_tasks"]] + [(c.name, c.task) for c in CONTEXTS.values() if c.name != "train"]
+records = common.read_json("metrics/cfb_returns.json")["returns"]
+for s in P["seeds"]:
+    records += common.read_json(f"metrics/td7/seed{s}.json")["returns"]
+for ctx, task in ROWS:  # the planner is deterministic given the spawn: one set of the evaluation spawns
+    r = ev.evaluate(planner.shortest_path(CONTEXTS[ctx], task), CONTEXTS[ctx], task, EVAL.rollouts, EVAL.eval_seed,
+                    ENV.reward, ENV.dense_margin)
+    records += ev.return_records("planner", ctx, task, 0, r)
+returns = pd.DataFrame(records)
+returns = returns[[(c, t) in ROWS for c, t in zip(returns.context, returns.task)]]
+table = ev.summarize(returns, EVAL.bootstrap_reps, EVAL.bootstrap_seed)
+order = {m: i for i, m in enumerate(["FB", "CFB", "TD7", "planner"])}
+rank = {"row": [ROWS.index(k) for k in zip(table.context, table.task)], "m": table.method.map(order)}
+table = table.assign(**rank).sort_values(["row", "m"]).drop(columns=["row", "m"]).reset_index(drop=True)
+common.atomic_write_text("results/table1.csv", table.round(2).to_csv(index=False))
+table.round(1)
+
+# %% [markdown]
+# ## Table 1, as in the paper (IQM [95 % CI]; max 1000)
+
+# %%
+PAPER = {  # the paper's Table 1 (IQM ± 95 % CI half-width, 5 seeds x 10 rollouts, full scale)
+    ("train", "reach_top_left"): {"FB": "930 ± 10", "CFB": "930 ± 10", "TD7": "985 ± 7"},
+    ("train", "reach_top_right"): {"FB": "810 ± 33", "CFB": "810 ± 10", "TD7": "905 ± 12"},
+    ("train", "reach_bottom_right"): {"FB": "405 ± 33", "CFB": "405 ± 33", "TD7": "901 ± 10"},
+    ("top_left", "reach_top_left"): {"FB": "250 ± 31", "CFB": "890 ± 10", "TD7": "965 ± 11"},
+    ("top_middle", "reach_top_right"): {"FB": "112 ± 5", "CFB": "676 ± 28", "TD7": "812 ± 24"},
+    ("middle_right", "reach_bottom_right"): {"FB": "88 ± 13", "CFB": "395 ± 42", "TD7": "889 ± 18"},
+}
+cell = table.assign(value=[f"{r.iqm:.0f} [{r.ci_low:.0f}, {r.ci_high:.0f}]" for r in table.itertuples()])
+wide = cell.pivot_table(index=["context", "task"], columns="method", values="value", aggfunc="first", sort=False)
+wide = wide[[m for m in order if m in wide.columns]]
+for m in ("FB", "CFB", "TD7"):
+    wide[f"paper {m}"] = [PAPER.get(k, {}).get(m, "-") for k in wide.index]
+n_seeds = table.groupby("method").n_seeds.max().to_dict()
+note = (f"IQM [95 % stratified-bootstrap CI] over seeds x {EVAL.rollouts} rollouts; seeds: "
+        + ", ".join(f"{m} {n}" for m, n in n_seeds.items()) + f"; reward `{ENV.reward}`. FB = CFB in the train "
+        "context (Δr = 0). Paper columns: the paper's Table 1 (IQM ± CI).")
+common.atomic_write_text("results/table1.md", wide.reset_index().to_markdown(index=False) + f"\n\n{note}\n")
+common.atomic_write_text("results/table1.tex", wide.reset_index().to_latex(index=False, escape=True)
+                         + f"% {note}\n")
+wide
+
+# %% [markdown]
+# ## Interval plot
+
+# %%
+fig, axes = plt.subplots(1, len(ROWS), figsize=(2.2 * len(ROWS), 2.8), sharey=True)
+colors = {"FB": "#e67e22", "CFB": "#8e44ad", "TD7": "#16a085", "planner": "#7f8c8d"}
+for ax, (ctx, task) in zip(axes, ROWS):
+    g = table[(table.context == ctx) & (table.task == task)]
+    for i, r in enumerate(g.itertuples()):
+        ax.errorbar(i, r.iqm, yerr=[[r.iqm - r.ci_low], [r.ci_high - r.iqm]], fmt="o", color=colors[r.method],
+                    capsize=3, label=r.method)
+    ax.set_xticks(range(len(g)), g.method, rotation=45, fontsize=7)
+    ax.set_title(f"{plots.context_title(ctx)}\n{task.removeprefix('reach_')}", fontsize=8)
+    ax.set_ylim(0, 1000)
+axes[0].set_ylabel("return (IQM, 95 % CI)")
+fig.tight_layout()
+plots.savefig(fig, "table1_intervals")
+plt.show()
+
+# %% [markdown]
+# ## Probability that CFB improves on FB (rliable, per test context)
+
+# %%
+poi = []
+for ctx, task in ROWS:
+    if ctx == "train":
+        continue
+    g = returns[(returns.context == ctx) & (returns.task == task)]
+    x, y = (g[g.method == m]["return"].to_numpy() for m in ("CFB", "FB"))
+    p, lo, hi = ev.probability_of_improvement(x, y, EVAL.bootstrap_reps, EVAL.bootstrap_seed)
+    poi.append({"context": ctx, "task": task, "p_cfb_gt_fb": p, "ci_low": lo, "ci_high": hi, "n": len(x)})
+poi = pd.DataFrame(poi)
+common.atomic_write_text("results/prob_improvement.csv", poi.round(4).to_csv(index=False))
+poi.round(3)
+
+# %%
+acc = {}
+for ctx, task in ROWS:
+    if ctx == "train":
+        continue
+    g = table[(table.context == ctx) & (table.task == task)].set_index("method")
+    acc[ctx] = {"cfb_above_fb": bool(g.loc["CFB", "iqm"] > g.loc["FB", "iqm"]),
+                "cis_apart": bool(g.loc["CFB", "ci_low"] > g.loc["FB", "ci_high"]),
+                "oracle_at_or_above_cfb": bool(g.loc["TD7", "iqm"] >= g.loc["CFB", "iqm"])}
+common.write_json("metrics/results.json", {"acceptance": acc, "table": table.round(2).to_dict("records")})
+pd.DataFrame(acc).T
