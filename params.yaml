@@ -31,16 +31,16 @@ data:
   n_envs: 32             # environments stepped side by side
   seed: 0
   agent: rnd
-  rnd:                   # URLB RND agent, reduced widths and update ratio for the 2-core CPU
-    hidden: 256
-    rnd_hidden: 256
+  rnd:                   # URLB RND agent, reduced widths, batch and update ratio for the 2-core CPU
+    hidden: 128
+    rnd_hidden: 128
     rnd_rep_dim: 512
     lr: 0.0001
     critic_tau: 0.01
-    batch_size: 256
+    batch_size: 128
     nstep: 3
     discount: 0.99
-    update_every: 32
+    update_every: 8
     seed_steps: 4000
     replay_size: 1000000
     stddev: 0.2

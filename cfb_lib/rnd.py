@@ -150,9 +150,9 @@ class RNDAgent:
         self.critic_target = Critic(obs_dim, action_dim, cfg.hidden).to(device)
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.rnd = RND(obs_dim, cfg.rnd_hidden, cfg.rnd_rep_dim, cfg.obs_clip).to(device)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr)
-        self.rnd_opt = torch.optim.Adam(self.rnd.predictor.parameters(), lr=cfg.lr)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr, fused=True)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr, fused=True)
+        self.rnd_opt = torch.optim.Adam(self.rnd.predictor.parameters(), lr=cfg.lr, fused=True)
         self.intr_std = RunningStd(device)
 
     def _noisy(self, mean: torch.Tensor, clip: float | None) -> torch.Tensor:
@@ -196,7 +196,7 @@ class RNDAgent:
         aq1, aq2 = self.critic(obs, a)
         actor_loss = -torch.min(aq1, aq2).mean()
         self.actor_opt.zero_grad(set_to_none=True)
-        actor_loss.backward()
+        actor_loss.backward(inputs=list(self.actor.parameters()))  # no wasted critic gradients
         self.actor_opt.step()
         with torch.no_grad():
             for p, tp in zip(self.critic.parameters(), self.critic_target.parameters()):

@@ -154,10 +154,11 @@ coverage.round(3)
 # ## State occupancy of the datasets (Figure 3)
 
 # %%
-fig, axes = plt.subplots(1, len(datasets), figsize=(2.3 * len(datasets) + 0.6, 2.5))
+fig, axes = plt.subplots(1, len(datasets), figsize=(2.7 * len(datasets) + 0.8, 2.9))
 for ax, (name, ds) in zip(np.atleast_1d(axes), datasets.items()):
     im = plots.heatmap(ax, data_lib.occupancy(ds.next_observation[:, :2], 0.01), 0.01)
-    plots.draw_maze(ax, CONTEXTS[name], spawn=False, title=f"{plots.context_title(name)} ({len(ds):,})")
+    plots.draw_maze(ax, CONTEXTS[name], spawn=False,
+                    title=f"{plots.context_title(name)}\n{len(ds):,} transitions, coverage {cov[name]['rnd']:.0%}")
 fig.colorbar(im, ax=axes, shrink=0.8, label="log10(1 + visits), 1 cm cells")
 plots.savefig(fig, "fig3_datasets")
 plt.show()
