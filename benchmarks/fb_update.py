@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import platform
 import statistics
 import sys
@@ -119,7 +120,7 @@ def main(argv=None) -> dict:
     p.add_argument("--precisions", default="fp32,bf16", help="comma-separated subset of fp32,bf16")
     p.add_argument("--gemm-size", type=int, default=4096)
     p.add_argument("--gemm-reps", type=int, default=3, help="big-GEMM repetitions before and after the updates")
-    for name, field in FBArch.__dataclass_fields__.items():
+    for name in FBArch.__dataclass_fields__:
         p.add_argument("--" + name.replace("_", "-").replace("preprocessor", "pre"), dest=name, type=int,
                        default=None, help=f"override arch.{name}")
     p.add_argument("--batch-size", type=int, default=None)
@@ -132,6 +133,7 @@ def main(argv=None) -> dict:
     arch.update({k: getattr(args, k) for k in FBArch.__dataclass_fields__ if getattr(args, k) is not None})
     batch = args.batch_size or preset["batch_size"]
 
+    load_before = os.getloadavg()[0]
     peak32 = gemm_gflops(torch.float32, args.gemm_size, args.gemm_reps)
     peak16 = gemm_gflops(torch.bfloat16, args.gemm_size, args.gemm_reps)
     results = {}
@@ -153,6 +155,7 @@ def main(argv=None) -> dict:
         "arch": args.arch, "fb_arch": dataclasses.asdict(FBArch(**arch)), "batch_size": batch,
         "threads": torch.get_num_threads(), "torch": torch.__version__, "cpu": platform.processor() or platform.machine(),
         "steps": args.steps, "warmup": args.warmup,
+        "load_avg_1min": [round(load_before, 2), round(os.getloadavg()[0], 2)],  # other work on the machine
         "gflop_per_update": round(flops / 1e9, 2), "gflop_per_update_nominal": round(nominal / 1e9, 2),
         "gemm_gflops_fp32": round(gemm32, 1), "gemm_gflops_fp32_all": [round(g) for g in peak32],
         "gemm_gflops_bf16": round(gemm16, 1), "gemm_size": args.gemm_size,

@@ -97,6 +97,21 @@ def iqm(x: np.ndarray) -> float:
     return float(metrics.aggregate_iqm(np.asarray(x, dtype=float).reshape(-1, 1)))
 
 
+class _seeded_global_numpy:
+    """rliable 1.2's StratifiedBootstrap draws its resamples from the *global* numpy RNG (its random_state
+    only reaches arch's unused generator), so the global RNG is seeded here and restored afterwards."""
+
+    def __init__(self, seed: int):
+        self.seed = seed
+
+    def __enter__(self):
+        self.state = np.random.get_state()
+        np.random.seed(self.seed)
+
+    def __exit__(self, *exc):
+        np.random.set_state(self.state)
+
+
 def iqm_ci(scores: np.ndarray, reps: int = 50_000, seed: int = 0) -> tuple[float, float, float]:
     """(IQM, CI low, CI high) of scores [runs] or [runs, tasks] with a 95 % stratified bootstrap (rliable)."""
     from rliable import library as rly
@@ -104,9 +119,10 @@ def iqm_ci(scores: np.ndarray, reps: int = 50_000, seed: int = 0) -> tuple[float
 
     s = np.asarray(scores, dtype=float)
     s = s.reshape(-1, 1) if s.ndim == 1 else s
-    point, interval = rly.get_interval_estimates(
-        {"m": s}, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=reps,
-        random_state=np.random.RandomState(seed))
+    with _seeded_global_numpy(seed):
+        point, interval = rly.get_interval_estimates(
+            {"m": s}, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=reps,
+            random_state=np.random.RandomState(seed))
     return float(point["m"][0]), float(interval["m"][0, 0]), float(interval["m"][1, 0])
 
 
@@ -118,9 +134,10 @@ def probability_of_improvement(x: np.ndarray, y: np.ndarray, reps: int = 50_000,
 
     x = np.asarray(x, float).reshape(len(x), -1)
     y = np.asarray(y, float).reshape(len(y), -1)
-    point, interval = rly.get_interval_estimates(
-        {"p": (x, y)}, metrics.probability_of_improvement, reps=reps,
-        random_state=np.random.RandomState(seed))
+    with _seeded_global_numpy(seed):
+        point, interval = rly.get_interval_estimates(
+            {"p": (x, y)}, metrics.probability_of_improvement, reps=reps,
+            random_state=np.random.RandomState(seed))
     lo, hi = np.ravel(interval["p"])  # interval is [[low], [high]]
     return float(point["p"]), float(lo), float(hi)
 

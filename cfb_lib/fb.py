@@ -5,9 +5,11 @@ policies pi(s, z) such that F(s, a, z)^T B(s') approximates the successor measur
 for Q_z(s, a) = F(s, a, z)^T z. Any reward r is then solved zero-shot by z = E[r(s') B(s')] (paper Eq. 3),
 which is what CFB builds on: it only changes the rewards fed to `FBModel.infer_z`.
 
-Architecture and hyper-parameters follow the CFB paper (Appendix B.2, Table 3), which follows the
-zero-shot-rl reference implementation; the defaults of `FBConfig` are the paper's values (the `paper`
-profile). Layer normalisation + Tanh after the first layer of every MLP, ReLU elsewhere.
+Architecture and hyper-parameters follow the CFB paper (Appendix B.2, Table 3); the defaults of `FBConfig` are
+the paper's values (the `paper` profile). Layer normalisation + Tanh after the first layer of every MLP, ReLU
+elsewhere. Details the paper leaves open follow the public FB implementations: a ReLU on the 512-d
+preprocessor embeddings, the online actor for the TD target actions, a straight-through clamp of the
+smoothed actions, z mixing with B of the current (not next) batch states.
 
 Training is deterministic given `FBConfig.seed`: all sampling (batches, z, policy noise) draws from one
 torch.Generator whose state is checkpointed, so an interrupted and resumed run ends with exactly the same
@@ -151,19 +153,9 @@ class FBConfig:
 # ----------------------------------------------------------------------------------------------------------
 
 
-class LayerNorm32(nn.LayerNorm):
-    """LayerNorm computed in fp32 (with the Tanh after it) also under bf16 autocast, as CUDA autocast does.
-
-    CPU autocast would run it, and the Tanh, in bf16: less precise and, for Tanh, 5x slower on this CPU.
-    """
-
-    def forward(self, x: Tensor) -> Tensor:
-        return super().forward(x.float())
-
-
 def mlp(in_dim: int, hidden_dim: int, hidden_layers: int, out_dim: int, *, out_relu: bool = False) -> nn.Sequential:
     """Linear -> LayerNorm -> Tanh, then (hidden_layers - 1) x [Linear -> ReLU], then a Linear output."""
-    layers: list[nn.Module] = [nn.Linear(in_dim, hidden_dim), LayerNorm32(hidden_dim), nn.Tanh()]
+    layers: list[nn.Module] = [nn.Linear(in_dim, hidden_dim), nn.LayerNorm(hidden_dim), nn.Tanh()]
     for _ in range(hidden_layers - 1):
         layers += [nn.Linear(hidden_dim, hidden_dim), nn.ReLU(inplace=True)]
     layers.append(nn.Linear(hidden_dim, out_dim))

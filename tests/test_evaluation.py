@@ -1,0 +1,76 @@
+"""The shared evaluation protocol: rollouts, IQM and bootstrap CIs, Table-1 rows, configuration."""
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from cfb_lib import common, config, envs, evaluation as ev, planner
+
+
+def test_iqm_is_the_25_percent_trimmed_mean():
+    x = np.array([0, 1, 2, 3, 4, 5, 6, 100.0])  # trims 2 from each end -> mean of 2, 3, 4, 5
+    assert ev.iqm(x) == pytest.approx(3.5)
+
+
+def test_iqm_ci_is_reproducible_and_brackets_the_point():
+    x = np.random.default_rng(0).normal(500, 50, 50)
+    a, b = ev.iqm_ci(x, reps=2000, seed=3), ev.iqm_ci(x, reps=2000, seed=3)
+    assert a == b
+    point, lo, hi = a
+    assert lo < point < hi and hi - lo < 60
+
+
+def test_probability_of_improvement():
+    x, y = np.full(10, 10.0) + np.arange(10), np.arange(10.0)
+    p, lo, hi = ev.probability_of_improvement(x, y, reps=500, seed=0)
+    assert p == pytest.approx(1.0) and lo <= p <= hi
+    p, _, _ = ev.probability_of_improvement(y, x, reps=500, seed=0)
+    assert p == pytest.approx(0.0)
+
+
+def test_summarize_rows_and_counts():
+    rows = []
+    for method, base in (("FB", 100.0), ("CFB", 800.0)):
+        for seed in (0, 1):
+            rows += ev.return_records(method, "top_left", "reach_top_left", seed, base + np.arange(10))
+    table = ev.summarize(pd.DataFrame(rows), reps=500, seed=0)
+    assert list(table.columns) == ev.TABLE_COLUMNS
+    assert list(table.method) == ["FB", "CFB"]
+    assert table.n_runs.tolist() == [20, 20] and table.n_seeds.tolist() == [2, 2]
+    assert table.iqm.tolist() == pytest.approx([104.5, 804.5])
+
+
+def test_rollout_returns_and_recording():
+    pol = planner.shortest_path("train", "reach_top_left")
+    out = ev.rollout(pol, "train", "reach_top_left", episodes=3, seed=0, record=True)
+    assert out["returns"].shape == (3,) and out["obs"].shape == (3, 1001, 4) and out["actions"].shape == (3, 1000, 2)
+    again = envs.reward("reach_top_left", out["obs"][:, 1:], out["actions"], "dense").sum(1)
+    np.testing.assert_allclose(again, out["returns"], rtol=1e-4)
+    assert out["returns"].min() > 800  # the target is in the spawn room
+    rnd = np.random.default_rng(0)
+    random_returns = ev.evaluate(lambda o: rnd.uniform(-1, 1, (len(o), 2)), "train", "reach_bottom_right", 3)
+    assert random_returns.max() < 50
+
+
+def test_configs_reject_bad_values():
+    with pytest.raises(config.ConfigError, match="env.reward must be one of"):
+        config.from_dict(ev.EnvConfig, {"reward": "shaped"}, "env")
+    with pytest.raises(config.ConfigError, match="unknown key evaluation.rollout "):
+        config.from_dict(ev.EvalConfig, {"rollout": 3}, "evaluation")
+    with pytest.raises(config.ConfigError, match="runtime.threads must be >= 0"):
+        config.from_dict(common.RuntimeConfig, {"threads": -1}, "runtime")
+    with pytest.raises(config.ConfigError, match="no section 'fbb'"):
+        config.section({"fb": {}}, "fbb")
+
+
+def test_atomic_json_write_replaces_and_leaves_no_temp(tmp_path):
+    p = tmp_path / "m.json"
+    common.write_json(p, {"a": np.float32(1.5), "b": np.arange(2)})
+    common.write_json(p, {"a": 2})
+    assert common.read_json(p) == {"a": 2}
+    assert [q.name for q in tmp_path.iterdir()] == ["m.json"]
+    with pytest.raises(FileNotFoundError, match="checkpoint not found"):
+        common.load_checkpoint(tmp_path / "none.pt")
+    (tmp_path / "bad.pt").write_bytes(b"garbage")
+    with pytest.raises(RuntimeError, match="bad.pt: cannot load checkpoint"):
+        common.load_checkpoint(tmp_path / "bad.pt")
