@@ -40,7 +40,7 @@ stages:
         - cfb_lib/fb.py
         - cfb_lib/cfb.py
         - cfb_lib/evaluation.py
-        - data/datasets
+        - data/datasets/train.npz
       params:
         - runtime
         - env

@@ -27,7 +27,7 @@ env:
 
 data:
   train_steps: 1000000   # transitions in the train context
-  test_steps: 200000     # transitions in each test context
+  test_steps: 400000     # transitions in each test context
   n_envs: 32             # environments stepped side by side
   seed: 0
   agent: rnd
