@@ -84,11 +84,19 @@ def read_json(path: str | os.PathLike) -> Any:
 
 
 def atomic_savez(path: str | os.PathLike, **arrays: np.ndarray) -> Path:
-    """np.savez_compressed to `path` atomically (the name is kept exactly, no '.npz' appended)."""
+    """A compressed .npz (np.load-compatible) written atomically and byte-for-byte deterministically.
+
+    Entries carry a fixed timestamp, so the same arrays give the same file (and the same DVC hash).
+    """
+    import zipfile
 
     def w(tmp: str) -> None:
-        with open(tmp, "wb") as fh:
-            np.savez_compressed(fh, **arrays)
+        with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+            for key, value in arrays.items():
+                info = zipfile.ZipInfo(f"{key}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+                info.compress_type = zipfile.ZIP_DEFLATED
+                with zf.open(info, "w", force_zip64=True) as fh:
+                    np.lib.format.write_array(fh, np.asanyarray(value), allow_pickle=False)
 
     return _atomic(path, w)
 

@@ -37,9 +37,7 @@ def draw_maze(ax: matplotlib.axes.Axes, context: envs.Context, task: str | None 
         ax.add_patch(Rectangle(lo, *(hi - lo), fc=SPAWN, alpha=0.12, ec=SPAWN, lw=0.8, ls="--", zorder=2))
         ax.plot(*((lo + hi) / 2), "o", color=SPAWN, ms=6, zorder=4)
     if task is not None:
-        tx, ty = envs.TARGETS[task]
-        ax.plot(tx, ty, marker="*", color=TARGET, ms=14, mec="k", mew=0.6, zorder=5)
-        ax.add_patch(plt.Circle((tx, ty), envs.SPARSE_BOUND, fc="none", ec=TARGET, lw=0.8, zorder=5))
+        draw_target(ax, task)
     ax.set_xlim(-h - 0.01, h + 0.01)
     ax.set_ylim(-h - 0.01, h + 0.01)
     ax.set_aspect("equal")
@@ -48,6 +46,13 @@ def draw_maze(ax: matplotlib.axes.Axes, context: envs.Context, task: str | None 
     ax.tick_params(labelsize=7)
     if title:
         ax.set_title(title)
+
+
+def draw_target(ax: matplotlib.axes.Axes, task: str, alpha: float = 1.0) -> None:
+    """Mark `task`'s target (star) and its 1.5 cm reward ball."""
+    tx, ty = envs.TARGETS[task]
+    ax.plot(tx, ty, marker="*", color=TARGET, ms=14, mec="k", mew=0.6, alpha=alpha, zorder=5)
+    ax.add_patch(plt.Circle((tx, ty), envs.SPARSE_BOUND, fc="none", ec=TARGET, lw=0.8, zorder=5))
 
 
 def heatmap(ax: matplotlib.axes.Axes, counts: np.ndarray, cell: float, log: bool = True, cmap: str = "viridis"):

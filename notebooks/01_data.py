@@ -61,7 +61,10 @@ pd.DataFrame(envs.contexts_table(CONTEXTS.values()))
 # %%
 fig, axes = plt.subplots(1, len(CONTEXTS), figsize=(2.3 * len(CONTEXTS), 2.5))
 for ax, ctx in zip(np.atleast_1d(axes), CONTEXTS.values()):
-    plots.draw_maze(ax, ctx, ctx.task, title=plots.context_title(ctx.name) + (f"\n{ctx.task}" if ctx.task else "\nall tasks"))
+    plots.draw_maze(ax, ctx, ctx.task, title=plots.context_title(ctx.name) + (f"\n{ctx.task}" if ctx.task else "\nall four tasks"))
+    if ctx.task is None:  # the train context is evaluated on every task: mark all four targets
+        for t in envs.TASKS:
+            plots.draw_target(ax, t, alpha=0.6)
 fig.tight_layout()
 plots.savefig(fig, "fig2_contexts")
 plt.show()
@@ -154,11 +157,11 @@ coverage.round(3)
 # ## State occupancy of the datasets (Figure 3)
 
 # %%
-fig, axes = plt.subplots(1, len(datasets), figsize=(2.7 * len(datasets) + 0.8, 2.9))
+fig, axes = plt.subplots(1, len(datasets), figsize=(2.6 * len(datasets) + 0.8, 3.1))
 for ax, (name, ds) in zip(np.atleast_1d(axes), datasets.items()):
     im = plots.heatmap(ax, data_lib.occupancy(ds.next_observation[:, :2], 0.01), 0.01)
     plots.draw_maze(ax, CONTEXTS[name], spawn=False,
-                    title=f"{plots.context_title(name)}\n{len(ds):,} transitions, coverage {cov[name]['rnd']:.0%}")
+                    title=f"{plots.context_title(name)}\n{len(ds) / 1e3:,.0f}k transitions\ncoverage {cov[name]['rnd']:.0%}")
 fig.colorbar(im, ax=axes, shrink=0.8, label="log10(1 + visits), 1 cm cells")
 plots.savefig(fig, "fig3_datasets")
 plt.show()
