@@ -54,7 +54,7 @@ data:
   exorl_dir: null        # folder of ExORL's point_mass_maze/rnd/buffer to use as the train dataset
   device: auto
 
-seeds: [0, 1]            # seeds of FB, classifiers and TD7 (the paper: 5)
+seeds: [0]               # seeds of FB, classifiers and TD7 (the paper: 5; one here to fit the session)
 train_tasks: [reach_top_left, reach_top_right, reach_bottom_right]  # train-context rows of Table 1
 
 evaluation:
@@ -126,8 +126,8 @@ td7:                     # offline TD7 oracle (Table 4 = profiles/paper.yaml); r
   critic_hidden: 128
   actor_hidden: 128
   lr: 0.0003
-  num_steps: 12000
+  num_steps: 8000
   log_every: 500
-  eval_every: 3000
-  checkpoint_every: 3000
+  eval_every: 2000
+  checkpoint_every: 2000
   device: auto
