@@ -266,7 +266,8 @@ def collect(context: str | envs.Context, steps: int, n_envs: int = 16, seed: int
             buf["step"][sl] = t
             filled += n_envs
             obs = next_obs
-            if learner is not None and filled >= rnd_cfg.seed_steps:
+            # learn once the random seed steps are done and an n-step successor can be sampled
+            if learner is not None and filled >= max(rnd_cfg.seed_steps, (rnd_cfg.nstep + 1) * n_envs):
                 debt += n_envs / rnd_cfg.update_every
                 while debt >= 1:
                     debt -= 1

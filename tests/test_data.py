@@ -153,3 +153,11 @@ def test_data_config_rejects_unknown_and_invalid_keys():
         config.from_dict(data.DataConfig, {"agent": "ppo"}, "data")
     with pytest.raises(config.ConfigError, match="unknown key data.rnd.hiden"):
         config.from_dict(data.DataConfig, {"rnd": {"hiden": 3}}, "data")
+
+
+def test_collect_without_seed_steps_starts_learning_once_nstep_is_possible():
+    import dataclasses
+
+    ds = data.collect("train", 1000, n_envs=1, seed=0, rnd_cfg=dataclasses.replace(TINY, seed_steps=0),
+                      progress=False)
+    assert ds.meta["updates"] == pytest.approx((1000 - (TINY.nstep + 1)) / TINY.update_every, abs=1)
