@@ -18,7 +18,7 @@ from pathlib import Path
 
 import yaml
 
-from cfb_lib import config
+from cfb_lib import common, config
 
 
 def parameter_names(notebook) -> set[str]:
@@ -53,6 +53,20 @@ def build_parameters(notebook_path: str, sections: list[str], extra: list[tuple[
     return nb, values
 
 
+def scrub_paths(path: str | os.PathLike, root: str | os.PathLike, source: str) -> None:
+    """Make an executed notebook machine-independent: paths under `root` become relative, and papermill's
+    input_path names the jupytext source instead of the temporary .ipynb."""
+    import json
+
+    p = Path(path)
+    nb = json.loads(p.read_text())
+    meta = nb.get("metadata", {}).get("papermill", {})
+    meta["input_path"], meta["output_path"] = source, str(p.relative_to(root)) if p.is_absolute() else str(p)
+    text = json.dumps(nb, indent=1, ensure_ascii=False) + "\n"
+    text = text.replace(str(Path(root).resolve()) + os.sep, "")
+    common.atomic_write_text(p, text)
+
+
 def run(notebook_path: str, output_path: str, sections: list[str], extra: list[tuple[str, str]],
         kernel: str, params_path: str = "params.yaml") -> None:
     import nbformat
@@ -72,6 +86,7 @@ def run(notebook_path: str, output_path: str, sections: list[str], extra: list[t
         finally:
             if tmp_out.exists():  # keep the executed notebook, also when a cell failed
                 os.replace(tmp_out, out)
+                scrub_paths(out, os.getcwd(), notebook_path)
     finally:
         os.unlink(src)
 

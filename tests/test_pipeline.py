@@ -120,3 +120,17 @@ def test_smoke_pipeline_executes_every_notebook(smoke_repo):
         assert (smoke_repo / "figures" / f"{fig}.png").stat().st_size > 10_000
     # the outputs of this checkout were not touched by the smoke run
     assert snapshot(ROOT) == before
+
+
+def test_executed_notebooks_carry_no_machine_paths(tmp_path):
+    nb = {"cells": [{"cell_type": "code", "outputs": [{"text": f"{tmp_path}/.venv/lib/x.py:1: warning"}]}],
+          "metadata": {"papermill": {"input_path": f"{tmp_path}/reports/.tmp.ipynb", "output_path": "x"}}}
+    out = tmp_path / "reports" / "nb.ipynb"
+    out.parent.mkdir()
+    out.write_text(json.dumps(nb))
+    run_notebook.scrub_paths(out, tmp_path, "notebooks/01_data.py")
+    text = out.read_text()
+    assert str(tmp_path) not in text and ".venv/lib/x.py" in text
+    assert json.loads(text)["metadata"]["papermill"]["input_path"] == "notebooks/01_data.py"
+    for committed in (ROOT / "reports").glob("*.ipynb"):
+        assert str(ROOT) not in committed.read_text(), committed
