@@ -5,12 +5,15 @@ stages:
     cmd: python -m cfb_lib.run_notebook notebooks/01_data.py reports/01_data.ipynb --sections runtime contexts env data
     deps:
       - notebooks/01_data.py
-      - cfb_lib/envs.py
-      - cfb_lib/planner.py
-      - cfb_lib/rnd.py
+      - cfb_lib/__init__.py
+      - cfb_lib/common.py
+      - cfb_lib/config.py
       - cfb_lib/data.py
-      - cfb_lib/plots.py
+      - cfb_lib/envs.py
       - cfb_lib/evaluation.py
+      - cfb_lib/planner.py
+      - cfb_lib/plots.py
+      - cfb_lib/rnd.py
     params:
       - runtime
       - contexts
@@ -37,9 +40,16 @@ stages:
       cmd: python -m cfb_lib.run_notebook notebooks/02_fb_pretraining.py reports/02_fb_seed${item}.ipynb --sections runtime env fb evaluation -p seed ${item}
       deps:
         - notebooks/02_fb_pretraining.py
-        - cfb_lib/fb.py
+        - cfb_lib/__init__.py
         - cfb_lib/cfb.py
+        - cfb_lib/common.py
+        - cfb_lib/config.py
+        - cfb_lib/data.py
+        - cfb_lib/envs.py
         - cfb_lib/evaluation.py
+        - cfb_lib/fb.py
+        - cfb_lib/plots.py
+        - cfb_lib/rnd.py
         - data/datasets/train.npz
       params:
         - runtime
@@ -71,7 +81,15 @@ stages:
       cmd: python -m cfb_lib.run_notebook notebooks/03_classifiers.py reports/03_classifiers_seed${item}.ipynb --sections runtime env contexts classifiers -p seed ${item}
       deps:
         - notebooks/03_classifiers.py
+        - cfb_lib/__init__.py
         - cfb_lib/classifiers.py
+        - cfb_lib/common.py
+        - cfb_lib/config.py
+        - cfb_lib/data.py
+        - cfb_lib/envs.py
+        - cfb_lib/evaluation.py
+        - cfb_lib/plots.py
+        - cfb_lib/rnd.py
         - data/datasets
       params:
         - runtime
@@ -97,10 +115,17 @@ stages:
     cmd: python -m cfb_lib.run_notebook notebooks/04_cfb_evaluation.py reports/04_cfb_evaluation.ipynb --sections runtime env contexts evaluation cfb classifiers fb seeds train_tasks
     deps:
       - notebooks/04_cfb_evaluation.py
+      - cfb_lib/__init__.py
       - cfb_lib/cfb.py
-      - cfb_lib/fb.py
       - cfb_lib/classifiers.py
+      - cfb_lib/common.py
+      - cfb_lib/config.py
+      - cfb_lib/data.py
+      - cfb_lib/envs.py
       - cfb_lib/evaluation.py
+      - cfb_lib/fb.py
+      - cfb_lib/plots.py
+      - cfb_lib/rnd.py
       - data/datasets
       - data/models/fb
       - data/models/clf
@@ -132,8 +157,15 @@ stages:
       cmd: python -m cfb_lib.run_notebook notebooks/05_td7_oracle.py reports/05_td7_seed${item}.ipynb --sections runtime env contexts evaluation td7 train_tasks -p seed ${item}
       deps:
         - notebooks/05_td7_oracle.py
-        - cfb_lib/td7.py
+        - cfb_lib/__init__.py
+        - cfb_lib/common.py
+        - cfb_lib/config.py
+        - cfb_lib/data.py
+        - cfb_lib/envs.py
         - cfb_lib/evaluation.py
+        - cfb_lib/plots.py
+        - cfb_lib/rnd.py
+        - cfb_lib/td7.py
         - data/datasets
       params:
         - runtime
@@ -164,8 +196,12 @@ stages:
     cmd: python -m cfb_lib.run_notebook notebooks/06_results.py reports/06_results.ipynb --sections env contexts evaluation seeds train_tasks
     deps:
       - notebooks/06_results.py
+      - cfb_lib/common.py
+      - cfb_lib/config.py
+      - cfb_lib/envs.py
       - cfb_lib/evaluation.py
       - cfb_lib/planner.py
+      - cfb_lib/plots.py
       - metrics/cfb_returns.json
       - metrics/td7
     params:

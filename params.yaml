@@ -84,7 +84,7 @@ fb:                      # Forward-Backward (paper: Table 3 = profiles/paper.yam
   z_mix_ratio: 0.5
   policy_noise: 0.2
   noise_clip: 0.3
-  num_steps: 30000
+  num_steps: 120000
   inference_labels: 10000
   log_every: 500
   eval_every: 5000
@@ -126,7 +126,7 @@ td7:                     # offline TD7 oracle (Table 4 = profiles/paper.yaml); r
   critic_hidden: 128
   actor_hidden: 128
   lr: 0.0003
-  num_steps: 8000
+  num_steps: 16000
   log_every: 500
   eval_every: 2000
   checkpoint_every: 2000

@@ -26,6 +26,27 @@ def get_device(name: str = "auto") -> torch.device:
     return torch.device(name)
 
 
+def config_hash(obj) -> str:
+    """Short stable hash of a JSON-able description (names resumable caches and checkpoint folders)."""
+    import hashlib
+
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:10]
+
+
+EXTENDABLE_KEYS = ("num_steps",)
+"""config keys a resumed training run may change: a longer run continues a shorter one's checkpoint"""
+
+
+def run_dir(root: str | os.PathLike, name: str, cfg_dict: dict, *extra) -> Path:
+    """Checkpoint folder of a training run: root/<name>_<hash of the config without num_steps, and extra>.
+
+    num_steps is left out of the hash (and of the trainers' config checks), so raising it continues the
+    finished shorter run instead of starting afresh; the update sequence does not depend on it.
+    """
+    key = {k: v for k, v in cfg_dict.items() if k not in EXTENDABLE_KEYS}
+    return Path(root) / f"{name}_{config_hash([key, *extra])}"
+
+
 def seed_everything(seed: int) -> None:
     """Seed torch (CPU and CUDA). numpy code takes explicit Generators, never the global RNG."""
     torch.manual_seed(seed)

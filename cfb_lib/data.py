@@ -209,13 +209,19 @@ def coverage(ds_or_xy: Dataset | np.ndarray, context: envs.Context, cell: float 
     return float((visited & reach).sum() / reach.sum())
 
 
-def occupancy(xy: np.ndarray, cell: float = 0.01) -> np.ndarray:
-    """[ny, nx] visit counts of positions xy [n, 2] on the grid of `envs.grid_centers(cell)`."""
+def _binned_sums(xy: np.ndarray, values: np.ndarray | float, cell: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per-cell sums of `values` and visit counts of positions xy [n, 2] on `envs.grid_centers(cell)`: [ny, nx] x2."""
     n = len(envs.grid_centers(cell)[0])
     iy, ix = envs.cells_of(xy, cell)
-    counts = np.zeros((n, n), dtype=np.int64)
-    np.add.at(counts, (iy, ix), 1)
-    return counts
+    s, c = np.zeros((n, n)), np.zeros((n, n), dtype=np.int64)
+    np.add.at(s, (iy, ix), values)
+    np.add.at(c, (iy, ix), 1)
+    return s, c
+
+
+def occupancy(xy: np.ndarray, cell: float = 0.01) -> np.ndarray:
+    """[ny, nx] visit counts of positions xy [n, 2] on the grid of `envs.grid_centers(cell)`."""
+    return _binned_sums(xy, 0.0, cell)[1]
 
 
 def _sample_nstep(rng: np.random.Generator, lo: int, filled: int, n_envs: int, nstep: int,
@@ -290,13 +296,6 @@ def collect(context: str | envs.Context, steps: int, n_envs: int = 16, seed: int
     return Dataset(**buf, meta=meta)
 
 
-def config_hash(obj) -> str:
-    """Short stable hash of a JSON-able description (names resumable caches)."""
-    import hashlib
-
-    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:10]
-
-
 def collect_cached(context: envs.Context, steps: int, cfg: DataConfig, cache_dir: str | os.PathLike,
                    agent: str | None = None, progress: bool = True) -> Dataset:
     """`collect`, resumable per context: a finished collection is cached under a hash of its settings
@@ -304,7 +303,7 @@ def collect_cached(context: envs.Context, steps: int, cfg: DataConfig, cache_dir
     agent = agent or cfg.agent
     key = {"context": dataclasses.asdict(context), "steps": steps, "n_envs": cfg.n_envs, "seed": cfg.seed,
            "agent": agent, "rnd": dataclasses.asdict(cfg.rnd) if agent == "rnd" else None}
-    path = Path(cache_dir) / f"{context.name}-{agent}-{config_hash(key)}.npz"
+    path = Path(cache_dir) / f"{context.name}-{agent}-{common.config_hash(key)}.npz"
     if path.exists():
         try:
             return load_dataset(path)
@@ -317,9 +316,5 @@ def collect_cached(context: envs.Context, steps: int, cfg: DataConfig, cache_dir
 
 def binned_mean(xy: np.ndarray, values: np.ndarray, cell: float) -> np.ndarray:
     """[ny, nx] mean of `values` [n] over positions xy [n, 2] binned on `envs.grid_centers(cell)` (NaN if empty)."""
-    n = len(envs.grid_centers(cell)[0])
-    iy, ix = envs.cells_of(xy, cell)
-    s, c = np.zeros((n, n)), np.zeros((n, n))
-    np.add.at(s, (iy, ix), values)
-    np.add.at(c, (iy, ix), 1)
+    s, c = _binned_sums(xy, values, cell)
     return np.where(c > 0, s / np.maximum(c, 1), np.nan)

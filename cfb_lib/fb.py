@@ -34,7 +34,7 @@ import torch.nn.functional as nnf
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
-from cfb_lib.common import atomic_write_text, get_device, load_checkpoint, save_checkpoint
+from cfb_lib.common import EXTENDABLE_KEYS, atomic_write_text, get_device, load_checkpoint, save_checkpoint
 from cfb_lib.config import from_dict, to_dict
 
 LOSS_NAMES = ("fb_loss", "ortho_loss", "actor_loss")
@@ -450,6 +450,8 @@ def _flat(d: dict, prefix: str = "") -> dict:
 
 def _config_diff(saved: dict, cfg: FBConfig) -> list[str]:
     a, b = _flat(saved), _flat(to_dict(cfg))
+    for k in EXTENDABLE_KEYS:  # a longer run continues a shorter one
+        a.pop(k, None), b.pop(k, None)
     return [f"{k}: checkpoint {a.get(k, '<missing>')!r} != config {b.get(k, '<missing>')!r}"
             for k in sorted(set(a) | set(b)) if a.get(k, "<missing>") != b.get(k, "<missing>")]
 

@@ -9,7 +9,6 @@ rates and the update ratio are parameters; the defaults are URLB's values (the `
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import torch
 import torch.nn.functional as F
@@ -203,6 +202,3 @@ class RNDAgent:
                 tp.lerp_(p, self.cfg.critic_tau)
         return {"rnd_loss": rnd_loss.detach(), "critic_loss": critic_loss.detach(),
                 "actor_loss": actor_loss.detach(), "intr_reward": reward.mean()}
-
-    def nstep_discount(self) -> float:
-        return math.pow(self.cfg.discount, self.cfg.nstep)

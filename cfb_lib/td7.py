@@ -49,7 +49,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
-from cfb_lib.common import atomic_write_text, get_device, load_checkpoint, save_checkpoint
+from cfb_lib.common import EXTENDABLE_KEYS, atomic_write_text, get_device, load_checkpoint, save_checkpoint
 from cfb_lib.config import from_dict
 
 _FORMAT = "cfb_lib.td7/1"
@@ -611,7 +611,7 @@ def _write_curve(path: Path, curve: list[dict[str, Any]]) -> None:
 
 
 def _config_diff(saved: dict[str, Any], now: dict[str, Any]) -> list[str]:
-    keys = list(now) + [k for k in saved if k not in now]
+    keys = [k for k in list(now) + [k for k in saved if k not in now] if k not in EXTENDABLE_KEYS]
     return [f"{k}: {saved.get(k, '<absent>')!r} (checkpoint) vs {now.get(k, '<absent>')!r} (now)"
             for k in keys if saved.get(k, "<absent>") != now.get(k, "<absent>")]
 

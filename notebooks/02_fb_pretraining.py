@@ -66,10 +66,11 @@ def eval_fn(model, step):
 # ## Pretraining
 #
 # Checkpoints go to `data/checkpoints/` under a hash of the configuration, outside the stage's outputs, so
-# an interrupted `dvc repro` resumes where it stopped; the finished model is `data/models/fb/seed<seed>.pt`.
+# an interrupted `dvc repro` resumes where it stopped. `num_steps` is not part of the hash: raising it continues
+# the finished shorter run (same result as one long run); the finished model is `data/models/fb/seed<seed>.pt`.
 
 # %%
-run_dir = f"data/checkpoints/fb_seed{seed}_{data.config_hash(config.to_dict(CFG))}"
+run_dir = common.run_dir("data/checkpoints", f"fb_seed{seed}", config.to_dict(CFG))
 t0 = time.perf_counter()
 model = fb_lib.train(CFG, TRAIN.arrays(), run_dir, eval_fn=eval_fn, progress=progress)
 train_seconds = time.perf_counter() - t0

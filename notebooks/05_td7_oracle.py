@@ -64,7 +64,7 @@ for ctx_name, task in RUNS:
                         EVAL.eval_seed + 1_000_000, ENV.reward, ENV.dense_margin)
         return {"return": float(np.mean(r))}
 
-    run_dir = f"data/checkpoints/td7_{ctx_name}_{task}_seed{seed}_{data.config_hash([config.to_dict(CFG), len(ds)])}"
+    run_dir = common.run_dir("data/checkpoints", f"td7_{ctx_name}_{task}_seed{seed}", config.to_dict(CFG), len(ds))
     t0 = time.perf_counter()
     agent = td7_lib.train(CFG, arrays, run_dir, eval_fn=eval_fn, progress=progress)
     seconds[f"{ctx_name}/{task}"] = round(time.perf_counter() - t0, 1)

@@ -282,6 +282,18 @@ def test_resume_is_exact(tmp_path):
         fb.train(tiny_cfg(log_every=3, lr=2e-3), data, tmp_path / "b", progress=False)
 
 
+def test_raising_num_steps_continues_a_finished_run(tmp_path):
+    data = toy_data()
+    straight = fb.train(tiny_cfg(num_steps=30), data, tmp_path / "a", progress=False)
+    short = fb.train(tiny_cfg(num_steps=20), data, tmp_path / "b", progress=False)
+    assert (tmp_path / "b" / "model.pt").exists()
+    assert not all(torch.equal(x, y) for x, y in zip(straight.state_dict().values(), short.state_dict().values()))
+    longer = fb.train(tiny_cfg(num_steps=30), data, tmp_path / "b", progress=False)
+    for (k, x), (_, y) in zip(straight.state_dict().items(), longer.state_dict().items()):
+        assert torch.equal(x, y), k
+    assert (tmp_path / "a" / "curve.csv").read_text() == (tmp_path / "b" / "curve.csv").read_text()
+
+
 def test_divergence_names_the_step(tmp_path):
     cfg = tiny_cfg(lr=1e12, log_every=5, num_steps=10)
     with pytest.raises(FloatingPointError, match=r"non-finite loss \(.*_loss = (nan|inf|-inf) at step \d+"):

@@ -220,6 +220,17 @@ def test_resume_equals_uninterrupted(tmp_path):
                            bc_lambda=0.5), data, tmp_path / "part", progress=False)
 
 
+def test_raising_num_steps_continues_a_finished_run(tmp_path):
+    data = random_data()
+    kw = dict(checkpoint_every=10, target_update_every=7, log_every=5, eval_every=10)
+    straight = td7.train(tiny_cfg(num_steps=30, **kw), data, tmp_path / "a", progress=False)
+    assert td7.train(tiny_cfg(num_steps=20, **kw), data, tmp_path / "b", progress=False).step == 20
+    longer = td7.train(tiny_cfg(num_steps=30, **kw), data, tmp_path / "b", progress=False)
+    assert longer.step == 30
+    a, b = straight.tensors(), longer.tensors()
+    assert all(torch.equal(a[k], b[k]) for k in a), [k for k in a if not torch.equal(a[k], b[k])]
+
+
 def test_nonfinite_loss_names_step(tmp_path, monkeypatch):
     calls = {"n": 0}
     real = td7.lap_huber
