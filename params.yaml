@@ -106,7 +106,7 @@ classifiers:             # DARC context classifiers (Table 2)
 
 cfb:
   delta_r_scale: 1.0
-  ablation_context: top_middle
+  ablation_context: top_left
   ablation_noise: [0.0, 0.1, 1.0]
   ablation_steps: 3000
   ablation_labels: [1000, 10000, 100000]

@@ -126,14 +126,20 @@ def iqm_ci(scores: np.ndarray, reps: int = 50_000, seed: int = 0) -> tuple[float
     return float(point["m"][0]), float(interval["m"][0, 0]), float(interval["m"][1, 0])
 
 
-def probability_of_improvement(x: np.ndarray, y: np.ndarray, reps: int = 50_000,
-                               seed: int = 0) -> tuple[float, float, float]:
-    """P(X > Y) with a 95 % stratified bootstrap CI (rliable); x, y: [runs] or [runs, tasks]."""
+def probability_of_improvement(x: np.ndarray, y: np.ndarray, reps: int = 50_000, seed: int = 0,
+                               resolution: float = 0.01) -> tuple[float, float, float]:
+    """P(X > Y) with a 95 % stratified bootstrap CI (rliable); x, y: [runs] or [runs, tasks].
+
+    Returns are rounded to `resolution` first, so that episodes which both score about nothing (the dense
+    reward's tails give returns like 1e-80 vs 1e-60) count as ties (1/2) instead of as improvements.
+    """
     from rliable import library as rly
     from rliable import metrics
 
-    x = np.asarray(x, float).reshape(len(x), -1)
-    y = np.asarray(y, float).reshape(len(y), -1)
+    if not resolution > 0:
+        raise ValueError(f"resolution must be > 0, got {resolution!r}")
+    x = np.round(np.asarray(x, float).reshape(len(x), -1) / resolution) * resolution
+    y = np.round(np.asarray(y, float).reshape(len(y), -1) / resolution) * resolution
     with _seeded_global_numpy(seed):
         point, interval = rly.get_interval_estimates(
             {"p": (x, y)}, metrics.probability_of_improvement, reps=reps,

@@ -20,6 +20,16 @@ def test_iqm_ci_is_reproducible_and_brackets_the_point():
     assert lo < point < hi and hi - lo < 60
 
 
+def test_probability_of_improvement_counts_negligible_differences_as_ties():
+    x, y = np.full(10, 1e-60), np.full(10, 1e-80)  # both "zero" returns; raw floats would say x > y always
+    p, lo, hi = ev.probability_of_improvement(x, y, reps=200, seed=0)
+    assert p == lo == hi == 0.5
+    p, _, _ = ev.probability_of_improvement(x + 1.0, y, reps=200, seed=0)
+    assert p == 1.0
+    with pytest.raises(ValueError, match="resolution"):
+        ev.probability_of_improvement(x, y, resolution=0)
+
+
 def test_probability_of_improvement():
     x, y = np.full(10, 10.0) + np.arange(10), np.arange(10.0)
     p, lo, hi = ev.probability_of_improvement(x, y, reps=500, seed=0)
