@@ -110,6 +110,7 @@ cfb:
   ablation_noise: [0.0, 0.1, 1.0]
   ablation_steps: 3000
   ablation_labels: [1000, 10000, 100000]
+  oracle_penalty: 1.0    # diagnostic: Δr from the true test dynamics (not the paper's method)
 
 td7:                     # offline TD7 oracle (Table 4 = profiles/paper.yaml); reduced widths and steps
   batch_size: 256

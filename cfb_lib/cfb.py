@@ -106,7 +106,7 @@ class CFBConfig:
 
     delta_r_scale: float = 1.0
     """weight of Δr in r + scale * Δr (the paper: 1)"""
-    ablation_context: str = "top_middle"
+    ablation_context: str = "top_left"
     """test context of the ablation"""
     ablation_noise: list[float] = dataclasses.field(default_factory=lambda: [0.0, 0.1, 1.0])
     """classifier input-noise stds of the ablation"""
@@ -114,10 +114,14 @@ class CFBConfig:
     """classifier updates of each ablation run"""
     ablation_labels: list[int] = dataclasses.field(default_factory=lambda: [1_000, 10_000, 100_000])
     """numbers of labelled transitions K of the ablation"""
+    oracle_penalty: float = 1.0
+    """diagnostic: Δr = -oracle_penalty on labels the test context's true dynamics forbid (DynamicsOracle)"""
 
     def __post_init__(self) -> None:
         if self.ablation_steps <= 0 or any(k <= 0 for k in self.ablation_labels):
             raise ValueError("cfb.ablation_steps and cfb.ablation_labels must be positive")
+        if not self.oracle_penalty > 0:
+            raise ValueError(f"cfb.oracle_penalty must be > 0, got {self.oracle_penalty!r}")
 
 
 def inference_labels(train: "Dataset", k: int, seed: int) -> "Dataset":
@@ -135,3 +139,40 @@ def task_policy(model, labels: "Dataset", task: str, env_cfg, classifier=None, d
                       classifier=classifier, obs=labels.observation, actions=labels.action,
                       delta_r_scale=delta_r_scale)
     return fb.make_policy(model, z)
+
+
+class DynamicsOracle:
+    """Ground-truth stand-in for the classifiers (a diagnostic beyond the paper, not CFB itself).
+
+    Replays each train-context transition (s, a) in the test context's own physics and returns
+    Δr = -penalty where the test context does not reach the recorded s' (the obstacle changes or forbids
+    the transition), 0 where it does. With deterministic dynamics the true log-ratio of an impossible
+    transition is -inf; a finite penalty keeps Eq. 3's mean finite. Comparing CFB with this Δr and with
+    the classifiers' separates classifier error from what the FB model itself can express.
+    """
+
+    def __init__(self, context, penalty: float = 1.0, tol: float = 1e-4):
+        from cfb_lib import envs
+
+        if not penalty > 0:
+            raise ValueError(f"penalty must be > 0, got {penalty!r}")
+        self.context, self.penalty, self.tol = context, float(penalty), float(tol)
+        self._physics = envs.make(context, "reach_top_left").physics
+
+    def changed(self, obs: Any, actions: Any, next_obs: Any) -> np.ndarray:
+        """[n] True where (s, a) in this context does not lead to s' (positions or velocities differ by > tol)."""
+        s, a, s2 = (np.asarray(x, dtype=np.float64) for x in (obs, actions, next_obs))
+        if s.ndim != 2 or s.shape[1] != 4 or a.shape != (len(s), 2) or s2.shape != s.shape:
+            raise ValueError(f"need obs [n, 4], actions [n, 2], next_obs [n, 4]; got {s.shape}, {a.shape}, {s2.shape}")
+        physics, out = self._physics, np.zeros(len(s), dtype=bool)
+        for i in range(len(s)):
+            with physics.reset_context():
+                physics.set_state(s[i])
+            physics.set_control(a[i])
+            physics.step()
+            out[i] = np.abs(physics.get_state() - s2[i]).max() > self.tol
+        return out
+
+    def delta_r(self, obs: Any, actions: Any, next_obs: Any) -> torch.Tensor:
+        """Δr [n]: -penalty where the transition is not what this context's physics does, else 0."""
+        return torch.as_tensor(-self.penalty * self.changed(obs, actions, next_obs), dtype=torch.float32)

@@ -50,6 +50,8 @@ TEST = [c for c in CONTEXTS.values() if c.name != "train"]
 TRAIN = data.load_dataset("data/datasets/train.npz")
 models = {s: fb_lib.load_model(f"data/models/fb/seed{s}.pt") for s in SEEDS}
 clfs = {(c.name, s): clf_lib.load_classifier(f"data/models/clf/seed{s}/{c.name}.pt") for c in TEST for s in SEEDS}
+# diagnostic beyond the paper: Δr from each test context's true dynamics (see the last section)
+oracles = {c.name: cfb_lib.DynamicsOracle(c, CFB.oracle_penalty) for c in TEST}
 
 
 K = config.from_dict(fb_lib.FBConfig, P["fb"], "fb").inference_labels
@@ -81,14 +83,15 @@ summary = returns.groupby(["context", "task", "method"])["return"].agg(
 summary.round(1)
 
 # %% [markdown]
-# ## Trajectories: FB runs into the obstacle, CFB goes round it
+# ## Trajectories of FB, CFB, and CFB with the true Δr (seed 0, 5 spawns)
 
 # %%
 fig, axes = plt.subplots(1, len(TEST), figsize=(3.1 * len(TEST), 3.1))
 s0 = SEEDS[0]
 for ax, ctx in zip(np.atleast_1d(axes), TEST):
     plots.draw_maze(ax, ctx, ctx.task, title=f"{plots.context_title(ctx.name)} ({ctx.task})")
-    for name, clf, color in (("FB", None, "#e67e22"), ("CFB", clfs[(ctx.name, s0)], "#8e44ad")):
+    for name, clf, color in (("FB", None, "#e67e22"), ("CFB", clfs[(ctx.name, s0)], "#8e44ad"),
+                             ("CFB, true Δr", oracles[ctx.name], "#27ae60")):
         out = ev.rollout(policy(s0, ctx.task, clf), ctx, ctx.task, 5, EVAL.eval_seed, ENV.reward, ENV.dense_margin,
                          record=True)
         plots.trajectories(ax, out["obs"][..., :2], color, label=f"{name} ({out['returns'].mean():.0f})")
@@ -126,6 +129,33 @@ for k in CFB.ablation_labels:
 ablation = pd.DataFrame(abl)
 ablation.round(3)
 
+# %% [markdown]
+# ## Diagnostic beyond the paper: Δr from the true dynamics
+#
+# `cfb_lib.cfb.DynamicsOracle` replays each label's (s, a) in the test context's own physics and sets
+# Δr = −`cfb.oracle_penalty` where the recorded s' cannot happen there (the ball touches or sits inside the
+# new obstacle), 0 elsewhere. CFB with this Δr shows what the FB model can do when Δr is right; the gap to
+# CFB with the classifiers is the classifiers' share of the error. It is not the paper's method (it needs
+# the test simulator) and is not in Table 1.
+
+# %%
+oracle_rows = []
+for s in SEEDS:
+    lab = LABELS[s]
+    for ctx in TEST:
+        flagged = oracles[ctx.name].changed(lab.observation, lab.action, lab.next_observation)
+        r = ev.evaluate(policy(s, ctx.task, oracles[ctx.name]), ctx, ctx.task, EVAL.rollouts, EVAL.eval_seed,
+                        ENV.reward, ENV.dense_margin)
+        mine = returns[(returns.seed == s) & (returns.context == ctx.name)]
+        oracle_rows.append({"seed": s, "context": ctx.name, "task": ctx.task, "flagged_labels": int(flagged.sum()),
+                            "fb_iqm": ev.iqm(mine[mine.method == "FB"]["return"]),
+                            "cfb_iqm": ev.iqm(mine[mine.method == "CFB"]["return"]),
+                            "cfb_true_delta_r_iqm": ev.iqm(r)})
+oracle_table = pd.DataFrame(oracle_rows)
+oracle_table.round(1)
+
 # %%
 common.write_json("metrics/cfb_returns.json", {"returns": records, "seeds": SEEDS, "rollouts": EVAL.rollouts})
-common.write_json("metrics/cfb_ablation.json", {"context": actx.name, "rows": ablation.to_dict("records")})
+common.write_json("metrics/cfb_ablation.json", {"context": actx.name, "rows": ablation.to_dict("records"),
+                                                "true_delta_r": oracle_table.to_dict("records"),
+                                                "oracle_penalty": CFB.oracle_penalty})

@@ -9,6 +9,7 @@ import pytest
 import torch
 from torch import nn
 
+from cfb_lib import cfb
 from cfb_lib.cfb import infer_task, relabel
 from cfb_lib.classifiers import ClassifierConfig, ContextClassifier
 
@@ -157,3 +158,35 @@ def test_inputs_go_to_the_model_device(batch):
     model = StandInFB().to("meta")
     z, _ = infer_task(model, batch["next_obs"], batch["rewards"])
     assert z.device.type == "meta" and z.shape == (D,)
+
+
+def _train_transition(xy, vel, action):
+    """(s, a, s') of one step of the unmodified maze from position xy with velocity vel."""
+    from cfb_lib import envs
+
+    physics = envs.make("train", "reach_top_left").physics
+    with physics.reset_context():
+        physics.set_state(np.array([*xy, *vel], dtype=float))
+    s = physics.get_state().copy()
+    physics.set_control(np.asarray(action, dtype=float))
+    physics.step()
+    return s, np.asarray(action, dtype=float), physics.get_state().copy()
+
+
+def test_dynamics_oracle_flags_only_transitions_the_obstacle_changes():
+    from cfb_lib import envs
+
+    top_left = envs.get_context("top_left")  # vertical bar x in [-0.18, -0.16], y in [0.17, 0.30]
+    blocked = _train_transition((-0.1895, 0.25), (0.1, 0.0), (1.0, 0.0))  # the ball touches the bar
+    free = _train_transition((0.1, -0.1), (0.05, -0.02), (0.3, -1.0))  # far from every obstacle
+    inside = _train_transition((-0.17, 0.24), (0.0, 0.0), (0.0, 0.0))  # a train state inside the bar
+    s, a, s2 = (np.stack(x) for x in zip(blocked, free, inside))
+    oracle = cfb.DynamicsOracle(top_left, penalty=2.0)
+    assert oracle.changed(s, a, s2).tolist() == [True, False, True]
+    assert oracle.delta_r(s, a, s2).tolist() == [-2.0, 0.0, -2.0]
+    # in the train context itself every train transition is possible: Δr = 0
+    assert not cfb.DynamicsOracle(envs.get_context("train")).changed(s, a, s2).any()
+    with pytest.raises(ValueError, match="penalty"):
+        cfb.DynamicsOracle(top_left, penalty=0.0)
+    with pytest.raises(ValueError, match="obs"):
+        oracle.changed(s[:, :2], a, s2)
