@@ -516,6 +516,9 @@ def train(cfg: FBConfig, data: dict[str, np.ndarray], out_dir, *, eval_fn: Calla
         agent.load_state_dict(state["agent"])
         gen.set_state(state["generator"])
         step, curve = state["step"], list(state["curve"])
+        if step > cfg.num_steps:
+            raise ValueError(f"{ckpt_path} holds {step} updates, more than num_steps = {cfg.num_steps}; "
+                             "raise num_steps or delete the checkpoint folder to train a shorter run")
         loss_sum.copy_(state["loss_sum"])
         loss_count = state["loss_count"]
 

@@ -670,6 +670,9 @@ def train(cfg: TD7Config, data: dict[str, np.ndarray], out_dir: str | Path, *,
         agent.load_state_dict(state["agent"])
         buffer.load_state_dict(state["buffer"])
         curve = list(state["curve"])
+        if agent.step > cfg.num_steps:
+            raise ValueError(f"{ckpt_path} holds {agent.step} updates, more than num_steps = {cfg.num_steps}; "
+                             "raise num_steps or delete the checkpoint folder to train a shorter run")
 
     def save() -> None:
         save_checkpoint(ckpt_path, {"format": _FORMAT, "config": cfg_dict, "data": fingerprint,

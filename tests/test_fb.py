@@ -292,6 +292,9 @@ def test_raising_num_steps_continues_a_finished_run(tmp_path):
     for (k, x), (_, y) in zip(straight.state_dict().items(), longer.state_dict().items()):
         assert torch.equal(x, y), k
     assert (tmp_path / "a" / "curve.csv").read_text() == (tmp_path / "b" / "curve.csv").read_text()
+    # a shorter run never silently returns the longer run's model
+    with pytest.raises(ValueError, match="holds 30 updates, more than num_steps = 20"):
+        fb.train(tiny_cfg(num_steps=20), data, tmp_path / "b", progress=False)
 
 
 def test_divergence_names_the_step(tmp_path):

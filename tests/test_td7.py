@@ -229,6 +229,8 @@ def test_raising_num_steps_continues_a_finished_run(tmp_path):
     assert longer.step == 30
     a, b = straight.tensors(), longer.tensors()
     assert all(torch.equal(a[k], b[k]) for k in a), [k for k in a if not torch.equal(a[k], b[k])]
+    with pytest.raises(ValueError, match="holds 30 updates, more than num_steps = 20"):
+        td7.train(tiny_cfg(num_steps=20, **kw), data, tmp_path / "b", progress=False)
 
 
 def test_nonfinite_loss_names_step(tmp_path, monkeypatch):
