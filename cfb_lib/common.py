@@ -47,6 +47,13 @@ def run_dir(root: str | os.PathLike, name: str, cfg_dict: dict, *extra) -> Path:
     return Path(root) / f"{name}_{config_hash([key, *extra])}"
 
 
+def check_not_longer(ckpt_path, step: int, num_steps: int) -> None:
+    """Refuse a checkpoint that holds more updates than `num_steps`: a shorter run never reuses a longer one."""
+    if step > num_steps:
+        raise ValueError(f"{ckpt_path} holds {step} updates, more than num_steps = {num_steps}; "
+                         "raise num_steps or delete the checkpoint folder to train a shorter run")
+
+
 def seed_everything(seed: int) -> None:
     """Seed torch (CPU and CUDA). numpy code takes explicit Generators, never the global RNG."""
     torch.manual_seed(seed)

@@ -34,7 +34,8 @@ import torch.nn.functional as nnf
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
-from cfb_lib.common import EXTENDABLE_KEYS, atomic_write_text, get_device, load_checkpoint, save_checkpoint
+from cfb_lib.common import (EXTENDABLE_KEYS, atomic_write_text, check_not_longer, get_device, load_checkpoint,
+                            save_checkpoint)
 from cfb_lib.config import from_dict, to_dict
 
 LOSS_NAMES = ("fb_loss", "ortho_loss", "actor_loss")
@@ -516,9 +517,7 @@ def train(cfg: FBConfig, data: dict[str, np.ndarray], out_dir, *, eval_fn: Calla
         agent.load_state_dict(state["agent"])
         gen.set_state(state["generator"])
         step, curve = state["step"], list(state["curve"])
-        if step > cfg.num_steps:
-            raise ValueError(f"{ckpt_path} holds {step} updates, more than num_steps = {cfg.num_steps}; "
-                             "raise num_steps or delete the checkpoint folder to train a shorter run")
+        check_not_longer(ckpt_path, step, cfg.num_steps)
         loss_sum.copy_(state["loss_sum"])
         loss_count = state["loss_count"]
 

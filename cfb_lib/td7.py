@@ -49,7 +49,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
-from cfb_lib.common import EXTENDABLE_KEYS, atomic_write_text, get_device, load_checkpoint, save_checkpoint
+from cfb_lib.common import (EXTENDABLE_KEYS, atomic_write_text, check_not_longer, get_device, load_checkpoint,
+                            save_checkpoint)
 from cfb_lib.config import from_dict
 
 _FORMAT = "cfb_lib.td7/1"
@@ -670,9 +671,7 @@ def train(cfg: TD7Config, data: dict[str, np.ndarray], out_dir: str | Path, *,
         agent.load_state_dict(state["agent"])
         buffer.load_state_dict(state["buffer"])
         curve = list(state["curve"])
-        if agent.step > cfg.num_steps:
-            raise ValueError(f"{ckpt_path} holds {agent.step} updates, more than num_steps = {cfg.num_steps}; "
-                             "raise num_steps or delete the checkpoint folder to train a shorter run")
+        check_not_longer(ckpt_path, agent.step, cfg.num_steps)
 
     def save() -> None:
         save_checkpoint(ckpt_path, {"format": _FORMAT, "config": cfg_dict, "data": fingerprint,
