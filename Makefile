@@ -1,22 +1,27 @@
 # make reproduce : create .venv from environment.lock, install cfb_lib, register the `cfb` kernel, dvc repro
 # make test      : the same set-up, then the test suite (unit tests, notebooks and the smoke pipeline)
+# make repro STAGE=fb@0 : the same set-up, then dvc repro of one stage (and what it needs)
 # make profile PROFILE=smoke|paper : write params.yaml for a profile (`git checkout params.yaml` = default)
 PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV := .venv
-STAMP := $(VENV)/.installed
+# The stamp is named after a hash of environment.lock and pyproject.toml: when their content changes (not
+# just their dates), the stamp is missing and .venv is brought back in line with the lock.
+LOCK_HASH := $(shell $(PYTHON) -c 'import hashlib; print(hashlib.sha256(open("environment.lock", "rb").read() + b"\0" + open("pyproject.toml", "rb").read()).hexdigest()[:16])')
+STAMP := $(VENV)/.installed-$(LOCK_HASH)
 export PATH := $(CURDIR)/$(VENV)/bin:$(PATH)
 export DVC_NO_ANALYTICS := 1
 export MUJOCO_GL := disable
 
-.PHONY: setup test reproduce profile clean-venv
+.PHONY: setup test reproduce repro profile clean-venv
 
-$(STAMP): environment.lock pyproject.toml
+$(STAMP):
 	$(PYTHON) -c 'import sys; assert sys.version_info[:2] == (3, 11), "Python 3.11 is required"'
 	test -x $(VENV)/bin/python || $(PYTHON) -m venv $(VENV)
 	$(VENV)/bin/python -m pip install -q -r environment.lock
 	$(VENV)/bin/python -m pip install -q -e . --no-deps
 	$(VENV)/bin/python -m ipykernel install --sys-prefix --name cfb --display-name "Python (cfb)" >/dev/null
-	touch $(STAMP)
+	rm -f $(VENV)/.installed $(VENV)/.installed-*
+	echo "$(LOCK_HASH)" > $(STAMP)
 
 setup: $(STAMP)
 
@@ -25,6 +30,9 @@ test: setup
 
 reproduce: setup
 	$(VENV)/bin/dvc repro
+
+repro: setup
+	$(VENV)/bin/dvc repro $(STAGE)
 
 profile: setup
 	$(VENV)/bin/python -m cfb_lib.config $(PROFILE)

@@ -1,10 +1,35 @@
 # Each stage converts its jupytext notebook (.py) to .ipynb and executes it with papermill (kernel `cfb`),
 # injecting the stage's params.yaml sections; the executed notebook is kept in reports/.
+# Commands run `sh tools/python`, the repository's .venv interpreter, so no activated environment is needed.
+# The first stage, `check`, validates all of params.yaml; every other stage depends on its output, so an
+# invalid parameter stops `dvc repro` before any stage has removed its previous outputs.
 stages:
+  check:
+    cmd: sh tools/python -m cfb_lib.check params.yaml --out reports/params_check.txt
+    deps:
+      - tools/python
+      - cfb_lib/__init__.py
+      - cfb_lib/cfb.py
+      - cfb_lib/check.py
+      - cfb_lib/classifiers.py
+      - cfb_lib/common.py
+      - cfb_lib/config.py
+      - cfb_lib/data.py
+      - cfb_lib/envs.py
+      - cfb_lib/evaluation.py
+      - cfb_lib/fb.py
+      - cfb_lib/rnd.py
+      - cfb_lib/td7.py
+    params:
+      - params.yaml:
+    outs:
+      - reports/params_check.txt:
+          cache: false
   data:
-    cmd: python -m cfb_lib.run_notebook notebooks/01_data.py reports/01_data.ipynb --sections runtime contexts env data
+    cmd: sh tools/python -m cfb_lib.run_notebook notebooks/01_data.py reports/01_data.ipynb --sections runtime contexts env data
     deps:
       - notebooks/01_data.py
+      - reports/params_check.txt
       - cfb_lib/__init__.py
       - cfb_lib/common.py
       - cfb_lib/config.py
@@ -14,6 +39,7 @@ stages:
       - cfb_lib/planner.py
       - cfb_lib/plots.py
       - cfb_lib/rnd.py
+      - data/exorl
     params:
       - runtime
       - contexts
@@ -37,9 +63,10 @@ stages:
   fb:
     foreach: ${seeds}
     do:
-      cmd: python -m cfb_lib.run_notebook notebooks/02_fb_pretraining.py reports/02_fb_seed${item}.ipynb --sections runtime env fb evaluation -p seed ${item}
+      cmd: sh tools/python -m cfb_lib.run_notebook notebooks/02_fb_pretraining.py reports/02_fb_seed${item}.ipynb --sections runtime env fb evaluation -p seed ${item}
       deps:
         - notebooks/02_fb_pretraining.py
+        - reports/params_check.txt
         - cfb_lib/__init__.py
         - cfb_lib/cfb.py
         - cfb_lib/common.py
@@ -78,9 +105,10 @@ stages:
   classifiers:
     foreach: ${seeds}
     do:
-      cmd: python -m cfb_lib.run_notebook notebooks/03_classifiers.py reports/03_classifiers_seed${item}.ipynb --sections runtime env contexts classifiers -p seed ${item}
+      cmd: sh tools/python -m cfb_lib.run_notebook notebooks/03_classifiers.py reports/03_classifiers_seed${item}.ipynb --sections runtime env contexts classifiers -p seed ${item}
       deps:
         - notebooks/03_classifiers.py
+        - reports/params_check.txt
         - cfb_lib/__init__.py
         - cfb_lib/classifiers.py
         - cfb_lib/common.py
@@ -112,9 +140,10 @@ stages:
         - metrics/clf_seed${item}.json:
             cache: false
   cfb:
-    cmd: python -m cfb_lib.run_notebook notebooks/04_cfb_evaluation.py reports/04_cfb_evaluation.ipynb --sections runtime env contexts evaluation cfb classifiers fb seeds train_tasks
+    cmd: sh tools/python -m cfb_lib.run_notebook notebooks/04_cfb_evaluation.py reports/04_cfb_evaluation.ipynb --sections runtime env contexts evaluation cfb classifiers fb seeds train_tasks
     deps:
       - notebooks/04_cfb_evaluation.py
+      - reports/params_check.txt
       - cfb_lib/__init__.py
       - cfb_lib/cfb.py
       - cfb_lib/classifiers.py
@@ -154,9 +183,10 @@ stages:
   td7:
     foreach: ${seeds}
     do:
-      cmd: python -m cfb_lib.run_notebook notebooks/05_td7_oracle.py reports/05_td7_seed${item}.ipynb --sections runtime env contexts evaluation td7 train_tasks -p seed ${item}
+      cmd: sh tools/python -m cfb_lib.run_notebook notebooks/05_td7_oracle.py reports/05_td7_seed${item}.ipynb --sections runtime env contexts evaluation td7 train_tasks -p seed ${item}
       deps:
         - notebooks/05_td7_oracle.py
+        - reports/params_check.txt
         - cfb_lib/__init__.py
         - cfb_lib/common.py
         - cfb_lib/config.py
@@ -193,9 +223,10 @@ stages:
         - metrics/td7/seed${item}_curves.csv:
             cache: false
   results:
-    cmd: python -m cfb_lib.run_notebook notebooks/06_results.py reports/06_results.ipynb --sections env contexts evaluation seeds train_tasks
+    cmd: sh tools/python -m cfb_lib.run_notebook notebooks/06_results.py reports/06_results.ipynb --sections env contexts evaluation seeds train_tasks
     deps:
       - notebooks/06_results.py
+      - reports/params_check.txt
       - cfb_lib/common.py
       - cfb_lib/config.py
       - cfb_lib/envs.py

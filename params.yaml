@@ -29,6 +29,8 @@ data:
   train_steps: 1000000   # transitions in the train context
   test_steps: 400000     # transitions in each test context
   n_envs: 32             # environments stepped side by side
+  stagger: true          # their episodes start at evenly spread phases (false: lock-step)
+  workers: 2             # collections run side by side, one process and one torch thread each
   seed: 0
   agent: rnd
   rnd:                   # URLB RND agent, reduced widths, batch and update ratio for the 2-core CPU
@@ -51,7 +53,7 @@ data:
   calibration_episodes: 20
   coverage_cell: 0.02
   random_baseline_steps: -1
-  exorl_dir: null        # folder of ExORL's point_mass_maze/rnd/buffer to use as the train dataset
+  exorl_dir: null        # ExORL's point_mass_maze/rnd buffer (a folder inside data/exorl/) as the train dataset
   device: auto
 
 seeds: [0]               # seeds of FB, classifiers and TD7 (the paper: 5; one here to fit the session)

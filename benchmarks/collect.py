@@ -2,7 +2,8 @@
 
     python benchmarks/collect.py --json [--steps 64000] [--profile params.yaml]
 
-Both loops use the same RND agent and networks (the `data.rnd` section of params.yaml, the default
+First the RND agent update alone (median ms on a fixed batch, with 1 thread and torch's default, its
+GFLOP and this CPU's fp32 GEMM rate). Both loops use the same RND agent and networks (the `data.rnd` section of params.yaml, the default
 profile). Two figures each: acting only (actor forward + environment step, what batching accelerates)
 and full collection with the agent's updates at the configured update ratio. Prints medians over
 repetitions.
@@ -19,7 +20,7 @@ import numpy as np
 import torch
 
 from cfb_lib import config, envs
-from cfb_lib.data import DataConfig, collect
+from cfb_lib.data import DataConfig, collect, machine_info
 from cfb_lib.rnd import RNDAgent
 
 
@@ -37,17 +38,71 @@ def acting_rate(cfg: DataConfig, n_envs: int, steps: int) -> float:
     return done / (time.perf_counter() - t0)
 
 
+def update_ms(cfg: DataConfig, threads: int, reps: int = 5, n: int = 100) -> float:
+    """Median ms of one RND agent update (RND predictor, critic, actor, target) on a fixed replay batch."""
+    torch.set_num_threads(threads)
+    agent = RNDAgent(cfg.rnd, 4, 2, torch.device("cpu"), seed=0)
+    b = cfg.rnd.batch_size
+    g = torch.Generator().manual_seed(0)
+    batch = (torch.randn(b, 4, generator=g) * 0.1, torch.rand(b, 2, generator=g) * 2 - 1,
+             torch.randn(b, 4, generator=g) * 0.1, torch.full((b, 1), cfg.rnd.discount ** cfg.rnd.nstep))
+    for _ in range(20):
+        agent.update(*batch)
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        for _ in range(n):
+            agent.update(*batch)
+        times.append(1e3 * (time.perf_counter() - t0) / n)
+    return statistics.median(times)
+
+
+def update_gflop(cfg: DataConfig) -> float:
+    """Multiply-adds x 2 of one update, counted layer by layer (forward 1x, backward 2x the weights' GEMMs)."""
+    r, h, b = cfg.rnd, cfg.rnd.hidden, cfg.rnd.batch_size
+    pred = 4 * r.rnd_hidden + r.rnd_hidden ** 2 + r.rnd_hidden * r.rnd_rep_dim  # MACs per row
+    actor = 4 * h + h * h + h * 2
+    critic = 6 * h + 2 * (h * h + h)
+    macs = (pred * (1 + 1 + 2 + 1)  # target once, predictor forward, its backward, forward after the step
+            + actor + critic  # target action and target critic
+            + critic * 3  # critic forward and backward
+            + actor * 3 + critic * 2)  # actor forward, critic forward, gradient back to the action, actor backward
+    return 2 * macs * b / 1e9
+
+
+def gemm_gflops(threads: int, size: int = 512) -> float:
+    """fp32 GEMM rate of this CPU (GFLOP/s) at `threads` threads: the ceiling of a compute-bound update."""
+    torch.set_num_threads(threads)
+    a, b = torch.randn(size, size), torch.randn(size, size)
+    for _ in range(3):
+        a @ b
+    t0 = time.perf_counter()
+    for _ in range(20):
+        a @ b
+    return 2 * size ** 3 * 20 / (time.perf_counter() - t0) / 1e9
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--steps", type=int, default=64_000, help="transitions per measurement")
     ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--update-only", action="store_true", help="only the update figures (seconds, not minutes)")
     ap.add_argument("--params", default="params.yaml")
     a = ap.parse_args()
     cfg = config.from_dict(DataConfig, config.load_params(a.params)["data"], "data")
     cfg.rnd.seed_steps = 0  # measure learning from the first step
-    res: dict = {"n_envs": cfg.n_envs, "rnd": {k: getattr(cfg.rnd, k) for k in ("hidden", "batch_size", "update_every")},
-                 "torch_threads": torch.get_num_threads()}
+    threads = torch.get_num_threads()
+    res: dict = {"cpu": machine_info()["cpu"], "update_gflop": round(update_gflop(cfg), 3)}
+    for t in sorted({1, threads}):
+        res[f"update_ms_{t}_threads"] = round(update_ms(cfg, t), 2)
+        res[f"gemm_gflops_{t}_threads"] = round(gemm_gflops(t), 1)
+    torch.set_num_threads(threads)
+    res.update({"n_envs": cfg.n_envs, "rnd": {k: getattr(cfg.rnd, k) for k in ("hidden", "batch_size", "update_every")},
+                 "torch_threads": torch.get_num_threads()})
+    if a.update_only:
+        print(json.dumps(res, indent=2) if a.json else res)
+        return
     for name, fn in {
         "acting_vector": lambda: acting_rate(cfg, cfg.n_envs, a.steps),
         "acting_single": lambda: acting_rate(cfg, 1, a.steps // 8),

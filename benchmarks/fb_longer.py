@@ -32,7 +32,9 @@ def main() -> None:
     train = data.load_dataset("data/datasets/train.npz")
     labels = cfb.inference_labels(train, cfg.inference_labels, args.seed)
     shutil.rmtree(args.out, ignore_errors=True)
-    shutil.copytree(common.run_dir("data/checkpoints", f"fb_seed{args.seed}", config.to_dict(cfg)), args.out)
+    run = common.run_dir("data/checkpoints", f"fb_seed{args.seed}", config.to_dict(cfg),
+                         fb_lib.data_fingerprint(train.arrays()))
+    shutil.copytree(run, args.out)
 
     def returns(model, episodes, seed):
         return ev.evaluate_tasks(lambda t: cfb.task_policy(model, labels, t, env), "train", envs.TASKS,

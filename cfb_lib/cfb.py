@@ -124,6 +124,17 @@ class CFBConfig:
             raise ValueError(f"cfb.oracle_penalty must be > 0, got {self.oracle_penalty!r}")
 
 
+def ablation_context(contexts: dict, name: str):
+    """The test context named by `cfb.ablation_context`; ConfigError where `contexts` has no such test context."""
+    from cfb_lib.config import ConfigError
+
+    tests = [n for n in contexts if n != "train"]
+    if name not in tests:
+        raise ConfigError(f"cfb.ablation_context: {name!r} is not a test context of params.yaml "
+                          f"(test contexts: {', '.join(tests) or 'none'})")
+    return contexts[name]
+
+
 def inference_labels(train: "Dataset", k: int, seed: int) -> "Dataset":
     """The K train-context transitions labelled for z inference: a seeded uniform sample per FB seed."""
     from cfb_lib import data

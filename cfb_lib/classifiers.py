@@ -40,7 +40,7 @@ import torch.nn.functional as F
 from torch import nn
 from tqdm.auto import tqdm
 
-from cfb_lib.common import get_device, load_checkpoint, save_checkpoint
+from cfb_lib.common import data_fingerprint, get_device, load_checkpoint, save_checkpoint
 from cfb_lib.config import from_dict
 
 TRAIN_LABEL = 0
@@ -159,6 +159,8 @@ class ContextClassifier(nn.Module):
                 self.f_sa = _mlp(self.obs_dim + self.action_dim, cfg.hidden, cfg.layers)
                 self.f_trans = _mlp(2 * self.obs_dim + self.action_dim, cfg.hidden, cfg.layers)
             _reset_linear(self, generator)
+        self.data_fingerprint: str | None = None
+        """`common.data_fingerprint` of the (train, test) data it was trained on (set by train_classifiers)"""
         # Standardisation statistics (identity until `set_standardization` is called).
         for name, dim in (("obs", self.obs_dim), ("act", self.action_dim), ("next_obs", self.obs_dim)):
             self.register_buffer(f"{name}_mean", torch.zeros(dim))
@@ -313,6 +315,8 @@ def train_classifiers(cfg: ClassifierConfig, train_data: dict, test_data: dict, 
         raise ValueError(f"heldout_fraction must be in [0, 1), got {heldout_fraction!r}")
     tr = _check_data(train_data, "train_data")
     te = _check_data(test_data, "test_data")
+    fingerprint = data_fingerprint({f"{name}.{k}": v for name, d in (("train", tr), ("test", te))
+                                    for k, v in d.items()})
     for k in _KEYS:
         if tr[k].shape[1] != te[k].shape[1]:
             raise ValueError(f"train_data[{k!r}] has width {tr[k].shape[1]}, test_data[{k!r}] {te[k].shape[1]}")
@@ -335,6 +339,7 @@ def train_classifiers(cfg: ClassifierConfig, train_data: dict, test_data: dict, 
     data0, data1 = rows(tr, idx_tr), rows(te, idx_te)  # label 0 (train context), label 1 (test context)
 
     clf = ContextClassifier(obs_dim, action_dim, cfg, generator=g_cpu).to(device)
+    clf.data_fingerprint = fingerprint
     if cfg.standardize:
         clf.set_standardization(*data0)
     opt = torch.optim.Adam(clf.parameters(), lr=cfg.lr)
@@ -398,6 +403,7 @@ def train_classifiers(cfg: ClassifierConfig, train_data: dict, test_data: dict, 
         "seconds": seconds,
         "ms_per_update": 1000.0 * seconds / cfg.num_steps,
         "device": str(device),
+        "data_fingerprint": fingerprint,
     }
     if len(held_tr) and len(held_te):
         h0, h1 = [x.cpu() for x in rows(tr, held_tr)], [x.cpu() for x in rows(te, held_te)]
@@ -423,13 +429,15 @@ def train_classifiers(cfg: ClassifierConfig, train_data: dict, test_data: dict, 
 
 
 def save_classifier(clf: ContextClassifier, path: str | Path) -> Path:
-    """Save weights, standardisation buffers, sizes and the config (as a plain dict) atomically."""
+    """Save weights, standardisation buffers, sizes, the config (as a plain dict) and the fingerprint of the
+    training data, atomically."""
     state = {
         "format": _FORMAT,
         "config": dataclasses.asdict(clf.config),
         "obs_dim": clf.obs_dim,
         "action_dim": clf.action_dim,
         "state_dict": {k: v.detach().cpu() for k, v in clf.state_dict().items()},
+        "data": clf.data_fingerprint,
     }
     return save_checkpoint(path, state)
 
@@ -446,6 +454,7 @@ def load_classifier(path: str | Path, device: str | torch.device | None = None) 
     cfg = from_dict(ClassifierConfig, state["config"], "classifier")
     clf = ContextClassifier(state["obs_dim"], state["action_dim"], cfg, generator=torch.Generator().manual_seed(0))
     clf.load_state_dict(state["state_dict"])
+    clf.data_fingerprint = state.get("data")
     if device is None:
         device = get_device(cfg.device if (cfg.device == "cpu" or torch.cuda.is_available()) else "cpu")
     dev = torch.device(device)

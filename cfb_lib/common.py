@@ -7,6 +7,8 @@ never leaves a half-written dataset, checkpoint or metrics file behind.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import io
 import json
 import os
 import tempfile
@@ -28,9 +30,20 @@ def get_device(name: str = "auto") -> torch.device:
 
 def config_hash(obj) -> str:
     """Short stable hash of a JSON-able description (names resumable caches and checkpoint folders)."""
-    import hashlib
-
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:10]
+
+
+def data_fingerprint(arrays: dict[str, np.ndarray]) -> str:
+    """Short sha256 of the content of named arrays (keys, dtypes, shapes and bytes, in key order).
+
+    Keys training runs and saved models on the data they were trained on: other data, other fingerprint.
+    """
+    h = hashlib.sha256()
+    for key in sorted(arrays):
+        a = np.ascontiguousarray(arrays[key])
+        h.update(json.dumps([key, a.dtype.str, a.shape]).encode())
+        h.update(memoryview(a).cast("B"))
+    return h.hexdigest()[:16]
 
 
 EXTENDABLE_KEYS = ("num_steps",)
@@ -41,7 +54,9 @@ def run_dir(root: str | os.PathLike, name: str, cfg_dict: dict, *extra) -> Path:
     """Checkpoint folder of a training run: root/<name>_<hash of the config without num_steps, and extra>.
 
     num_steps is left out of the hash (and of the trainers' config checks), so raising it continues the
-    finished shorter run instead of starting afresh; the update sequence does not depend on it.
+    finished shorter run instead of starting afresh; the update sequence does not depend on it. Pass the
+    `data_fingerprint` of the training data in `extra`: a run on other data then gets a new folder (the old
+    one is left alone) instead of resuming a checkpoint made for other data.
     """
     key = {k: v for k, v in cfg_dict.items() if k not in EXTENDABLE_KEYS}
     return Path(root) / f"{name}_{config_hash([key, *extra])}"
@@ -130,8 +145,19 @@ def atomic_savez(path: str | os.PathLike, **arrays: np.ndarray) -> Path:
 
 
 def save_checkpoint(path: str | os.PathLike, state: dict) -> Path:
-    """torch.save a dict of tensors / plain Python values atomically."""
-    return _atomic(path, lambda tmp: torch.save(state, tmp))
+    """torch.save a dict of tensors / plain Python values atomically and byte-for-byte deterministically.
+
+    torch.save names the records inside its zip after the file it writes (here a random temporary name),
+    so the state is serialised to memory first: the same state gives the same bytes (and DVC hash).
+    """
+    buf = io.BytesIO()
+    torch.save(state, buf)
+
+    def w(tmp: str) -> None:
+        with open(tmp, "wb") as fh:
+            fh.write(buf.getbuffer())
+
+    return _atomic(path, w)
 
 
 def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> dict:

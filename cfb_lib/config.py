@@ -120,13 +120,40 @@ def repo_root(start: str | os.PathLike | None = None) -> Path:
     raise ConfigError(f"no params.yaml found in {p} or any parent folder")
 
 
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """yaml.SafeLoader that refuses a mapping holding the same key twice (PyYAML keeps the last one)."""
+
+
+def _unique_mapping(loader: _UniqueKeyLoader, node: yaml.MappingNode, deep: bool = False) -> dict:
+    seen: set = set()
+    for key_node, _ in node.value:
+        key = loader.construct_object(key_node, deep=True)
+        if key in seen:
+            raise ConfigError(f"duplicate key {key!r} at line {key_node.start_mark.line + 1}")
+        seen.add(key)
+    return loader.construct_mapping(node, deep=deep)
+
+
+_UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _unique_mapping)
+
+
+def load_yaml(path: str | os.PathLike) -> Any:
+    """Parse a YAML file safely; a syntax error or a duplicate key raises ConfigError naming the file."""
+    try:
+        with open(path) as fh:
+            return yaml.load(fh, Loader=_UniqueKeyLoader)
+    except ConfigError as e:
+        raise ConfigError(f"{path}: {e}") from e
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{path}: not valid YAML ({e})") from e
+
+
 def load_params(path: str | os.PathLike | None = None) -> dict:
-    """Read params.yaml (default: the one in the repository root) as a dict."""
+    """Read params.yaml (default: the one in the repository root) as a dict; duplicate keys are refused."""
     path = Path(path) if path is not None else repo_root() / "params.yaml"
     if not path.exists():
         raise ConfigError(f"{path}: parameters file not found")
-    with open(path) as fh:
-        params = yaml.safe_load(fh) or {}
+    params = load_yaml(path) or {}
     if not isinstance(params, dict):
         raise ConfigError(f"{path}: expected a mapping at the top level")
     return params
@@ -170,8 +197,7 @@ def apply_profile(profile: str | os.PathLike, params_path: str | os.PathLike = "
     if not prof.exists():
         raise ConfigError(f"profile {profile!r} not found (looked for {profile} and {prof})")
     base = load_params(params_path)
-    with open(prof) as fh:
-        overlay = yaml.safe_load(fh) or {}
+    overlay = load_yaml(prof) or {}
     merged = merge(base, overlay)
     header = (f"# Parameters of every stage, profile `{prof.stem}` (written by `python -m cfb_lib.config "
               f"{prof.stem}`;\n# `git checkout params.yaml` restores the default profile).\n")
@@ -179,10 +205,50 @@ def apply_profile(profile: str | os.PathLike, params_path: str | os.PathLike = "
     return merged
 
 
-if __name__ == "__main__":  # python -m cfb_lib.config <profile> [params.yaml]
+def parse_seeds(value: Any) -> list[int]:
+    """The `seeds` section: a non-empty list of distinct integers >= 0 (a repeated seed would count one
+    run twice in the statistics)."""
+    if not isinstance(value, (list, tuple)) or not value:
+        raise ConfigError(f"seeds: expected a non-empty list of integer seeds, got {value!r}")
+    seeds = [_check_type(v, int, f"seeds[{i}]") for i, v in enumerate(value)]
+    for i, s in enumerate(seeds):
+        if s < 0:
+            raise ConfigError(f"seeds[{i}]: seeds must be >= 0, got {s}")
+        if s in seeds[:i]:
+            raise ConfigError(f"seeds: seed {s} is listed twice; each seed is one run, and a repeat would count "
+                              "the same run twice in the statistics")
+    return seeds
+
+
+def parse_train_tasks(value: Any) -> list[str]:
+    """The `train_tasks` section: distinct task names (the train-context rows of Table 1)."""
+    from cfb_lib import envs
+
+    if not isinstance(value, (list, tuple)):
+        raise ConfigError(f"train_tasks: expected a list of tasks, got {value!r}")
+    tasks = [_check_type(v, str, f"train_tasks[{i}]") for i, v in enumerate(value)]
+    for i, t in enumerate(tasks):
+        if t not in envs.TARGETS:
+            raise ConfigError(f"train_tasks[{i}]: unknown task {t!r} (tasks: {', '.join(envs.TASKS)})")
+        if t in tasks[:i]:
+            raise ConfigError(f"train_tasks: task {t!r} is listed twice")
+    return tasks
+
+
+def main(argv: list[str] | None = None) -> None:
+    """python -m cfb_lib.config <profile> [params.yaml]: write params.yaml for a profile."""
     import sys
 
-    if len(sys.argv) not in (2, 3):
-        sys.exit("usage: python -m cfb_lib.config <smoke|paper|path/to/profile.yaml> [params.yaml]")
-    apply_profile(sys.argv[1], *(sys.argv[2:]))
-    print(f"params.yaml now holds profile {sys.argv[1]}")
+    argv = sys.argv[1:] if argv is None else argv
+    if len(argv) not in (1, 2):
+        sys.exit("usage: python -m cfb_lib.config <smoke|paper|path/to/profile.yaml> [params.yaml]\n"
+                 "(validate params.yaml: python -m cfb_lib.check)")
+    try:
+        apply_profile(*argv)
+    except ConfigError as e:
+        sys.exit(f"error: {e}")
+    print(f"params.yaml now holds profile {argv[0]}")
+
+
+if __name__ == "__main__":
+    main()

@@ -12,6 +12,7 @@ import dataclasses
 import glob
 import json
 import os
+import platform
 import subprocess
 import time
 from pathlib import Path
@@ -25,6 +26,8 @@ from cfb_lib import common, envs
 from cfb_lib.rnd import RNDAgent, RNDConfig
 
 OBS_DIM, ACTION_DIM = 4, 2
+COLLECTOR_VERSION = 2
+"""bumped when the collector's algorithm changes, so older cached collections are not reused"""
 # key -> (trailing shape, dtype) of every array in a dataset file
 SCHEMA = {
     "observation": ((OBS_DIM,), np.float32),
@@ -60,13 +63,17 @@ class DataConfig:
     """grid cell (m) of the coverage measure"""
     random_baseline_steps: int = -1
     """transitions of the uniform-random coverage baseline per context (-1: the context's budget, 0: off)"""
+    stagger: bool = True
+    """start the side-by-side environments' episodes at evenly spread phases (False: all in lock-step)"""
+    workers: int = 1
+    """collections run side by side in separate processes, one torch thread each (1: in this process)"""
     exorl_dir: str | None = None
     """folder of ExORL's point_mass_maze RND buffer (per-episode .npz); if set it is the train dataset"""
     device: str = "auto"
     """torch device of the RND agent: auto, cpu or cuda"""
 
     def __post_init__(self) -> None:
-        for name in ("train_steps", "test_steps", "n_envs", "inference_size"):
+        for name in ("train_steps", "test_steps", "n_envs", "inference_size", "workers"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"data.{name} must be positive, got {getattr(self, name)}")
         if self.agent not in ("rnd", "random"):
@@ -84,6 +91,8 @@ class Dataset:
     episode: np.ndarray  # [N] int32
     step: np.ndarray  # [N] int32, time step within the episode
     meta: dict = dataclasses.field(default_factory=dict)
+    timing: dict = dataclasses.field(default_factory=dict, compare=False)
+    """how long it took to make, and where (never written into the file)"""
 
     def __len__(self) -> int:
         return len(self.observation)
@@ -209,6 +218,37 @@ def coverage(ds_or_xy: Dataset | np.ndarray, context: envs.Context, cell: float 
     return float((visited & reach).sum() / reach.sum())
 
 
+ROOMS = ("top_left", "top_right", "bottom_left", "bottom_right")
+"""the maze's four rooms, split at x = 0 and y = 0"""
+
+
+def rooms_of(xy: np.ndarray) -> np.ndarray:
+    """[n] index into ROOMS of positions xy [n, 2] (x < 0 is left, y >= 0 is top)."""
+    xy = np.asarray(xy)
+    return np.where(xy[:, 1] >= 0, 0, 2) + (xy[:, 0] >= 0)
+
+
+def room_share(ds_or_xy: Dataset | np.ndarray) -> dict[str, float]:
+    """Fraction of the transitions whose next state lies in each room."""
+    xy = ds_or_xy.next_observation[:, :2] if isinstance(ds_or_xy, Dataset) else np.asarray(ds_or_xy)
+    counts = np.bincount(rooms_of(xy), minlength=4) / max(len(xy), 1)
+    return {r: float(c) for r, c in zip(ROOMS, counts)}
+
+
+def target_room(task: str) -> str:
+    """The room that holds the target of `task`."""
+    return ROOMS[int(rooms_of(np.asarray(envs.TARGETS[envs.check_task(task)])[None])[0])]
+
+
+def dense_coverage(ds_or_xy: Dataset | np.ndarray, context: envs.Context, cell: float = 0.02,
+                   min_visits: int = 5) -> float:
+    """Fraction of the reachable cells visited at least `min_visits` times (a dataset, not a path, covers them)."""
+    xy = ds_or_xy.next_observation[:, :2] if isinstance(ds_or_xy, Dataset) else np.asarray(ds_or_xy)
+    reach = envs.reachable_mask(context, cell)
+    counts = _binned_sums(xy, 0.0, cell)[1]
+    return float(((counts >= min_visits) & reach).sum() / reach.sum())
+
+
 def _binned_sums(xy: np.ndarray, values: np.ndarray | float, cell: float) -> tuple[np.ndarray, np.ndarray]:
     """Per-cell sums of `values` and visit counts of positions xy [n, 2] on `envs.grid_centers(cell)`: [ny, nx] x2."""
     n = len(envs.grid_centers(cell)[0])
@@ -224,94 +264,164 @@ def occupancy(xy: np.ndarray, cell: float = 0.01) -> np.ndarray:
     return _binned_sums(xy, 0.0, cell)[1]
 
 
-def _sample_nstep(rng: np.random.Generator, lo: int, filled: int, n_envs: int, nstep: int,
-                  batch: int) -> np.ndarray:
-    """Indices of rows whose n-step successor (same env, +nstep-1 rows of n_envs) is in the same episode."""
+def _sample_nstep(rng: np.random.Generator, lo: int, filled: int, nstep: int, batch: int) -> np.ndarray:
+    """Indices of replay rows in [lo, filled) whose n-step successor (+nstep-1 rows) is in the same episode.
+
+    The replay holds finished episodes only, each as EPISODE_STEPS consecutive rows from row 0.
+    """
     out = np.empty(0, dtype=np.int64)
     while len(out) < batch:
         i = rng.integers(lo, filled, size=2 * batch)
-        t = (i // n_envs) % envs.EPISODE_STEPS
-        ok = (t + nstep - 1 < envs.EPISODE_STEPS) & (i + (nstep - 1) * n_envs < filled)
-        out = np.concatenate([out, i[ok]])
+        out = np.concatenate([out, i[i % envs.EPISODE_STEPS + nstep - 1 < envs.EPISODE_STEPS]])
     return out[:batch]
 
 
+def episode_offsets(n_envs: int, stagger: bool) -> np.ndarray:
+    """[n_envs] vector step at which each environment starts its first episode.
+
+    Staggered: evenly spread over one episode, so episodes start (and the agent's policy is sampled) at
+    n_envs different phases instead of all together; lock-step: all at 0.
+    """
+    return (np.arange(n_envs) * envs.EPISODE_STEPS) // n_envs if stagger else np.zeros(n_envs, dtype=np.int64)
+
+
 def collect(context: str | envs.Context, steps: int, n_envs: int = 16, seed: int = 0, agent: str = "rnd",
-            rnd_cfg: RNDConfig | None = None, device: str = "auto", progress: bool = True) -> Dataset:
+            rnd_cfg: RNDConfig | None = None, device: str = "auto", progress: bool = True,
+            stagger: bool = True) -> Dataset:
     """Reward-free collection of >= `steps` transitions (whole 1000-step episodes) in `context`.
 
-    `n_envs` environments step side by side with one batched actor forward; the agent (RND) learns online
-    with one update per `rnd_cfg.update_every` transitions. Rows are stored in (round, step, env) order.
+    `n_envs` environments step side by side with one batched actor forward; each runs the same number of
+    episodes back to back, env i starting `episode_offsets(n_envs, stagger)[i]` steps late. As in URLB, an
+    episode enters the replay (and the dataset, in order of completion) only once it is finished, and the
+    agent (RND) learns online with one update per `rnd_cfg.update_every` transitions taken. With
+    n_envs = 1 this is URLB's single-environment loop.
     """
     ctx = envs.get_context(context)
     rnd_cfg = rnd_cfg or RNDConfig()
     dev = common.get_device(device)
-    rounds = -(-steps // (n_envs * envs.EPISODE_STEPS))
-    total = rounds * n_envs * envs.EPISODE_STEPS
+    T = envs.EPISODE_STEPS
+    per_env = -(-steps // (n_envs * T))  # episodes per environment
+    total = per_env * n_envs * T
     buf = {k: np.zeros((total, *shape), dtype) for k, (shape, dtype) in SCHEMA.items()}
+    ep = {k: np.zeros((n_envs, T, *shape), dtype) for k, (shape, dtype) in SCHEMA.items() if k not in ("episode", "step")}
     rng = np.random.default_rng(seed)
     venv = envs.VectorEnv(ctx, ctx.task or envs.TASKS[0], n=n_envs, seed=seed * 100_003)
     learner = RNDAgent(rnd_cfg, OBS_DIM, ACTION_DIM, dev, seed) if agent == "rnd" else None
     gen = torch.Generator().manual_seed(seed)
     disc = torch.full((rnd_cfg.batch_size, 1), (rnd_cfg.discount ** rnd_cfg.nstep), device=dev)
-    filled, debt, updates, t0 = 0, 0.0, 0, time.perf_counter()
+    offsets = episode_offsets(n_envs, stagger)
+    obs = np.zeros((n_envs, OBS_DIM), np.float32)
+    taken, filled, done_eps, debt, updates, t0 = 0, 0, 0, 0.0, 0, time.perf_counter()
     bar = tqdm(total=total, desc=f"collect {ctx.name} ({agent})", unit="tr", disable=not progress, mininterval=2)
     last_metrics: dict = {}
-    for r in range(rounds):
-        obs = venv.reset()
-        for t in range(envs.EPISODE_STEPS):
-            if learner is None or filled < rnd_cfg.seed_steps:
-                action = torch.rand((n_envs, ACTION_DIM), generator=gen).numpy() * 2 - 1
-            else:
-                action = learner.act(torch.as_tensor(obs, device=dev)).cpu().numpy()
-            sl = slice(filled, filled + n_envs)
-            buf["physics"][sl] = venv.physics_states()
-            next_obs, _, _ = venv.step(action)
-            buf["observation"][sl], buf["action"][sl], buf["next_observation"][sl] = obs, action, next_obs
-            buf["episode"][sl] = r * n_envs + np.arange(n_envs)
-            buf["step"][sl] = t
-            filled += n_envs
-            obs = next_obs
-            # learn once the random seed steps are done and an n-step successor can be sampled
-            if learner is not None and filled >= max(rnd_cfg.seed_steps, (rnd_cfg.nstep + 1) * n_envs):
-                debt += n_envs / rnd_cfg.update_every
-                while debt >= 1:
-                    debt -= 1
-                    idx = _sample_nstep(rng, max(0, filled - rnd_cfg.replay_size), filled, n_envs,
-                                        rnd_cfg.nstep, rnd_cfg.batch_size)
-                    nidx = idx + (rnd_cfg.nstep - 1) * n_envs
-                    batch = [torch.as_tensor(a, device=dev) for a in
-                             (buf["observation"][idx], buf["action"][idx], buf["next_observation"][nidx])]
-                    last_metrics = learner.update(*batch, disc)
-                    updates += 1
-            if t % 100 == 99:
-                bar.update(100 * n_envs)
-                if last_metrics:
-                    bar.set_postfix({k: f"{float(v):.3g}" for k, v in last_metrics.items()}, refresh=False)
+    for step in range(int(offsets[-1]) + per_env * T):
+        rel = step - offsets  # [n_envs] steps since each env's first reset
+        active = np.flatnonzero((rel >= 0) & (rel < per_env * T))
+        t = rel[active] % T  # [k] step within the episode
+        starting = active[t == 0]
+        if len(starting):
+            obs[starting] = venv.reset_some(starting)
+        if learner is None or taken < rnd_cfg.seed_steps:
+            action = torch.rand((n_envs, ACTION_DIM), generator=gen).numpy() * 2 - 1
+        else:
+            action = learner.act(torch.as_tensor(obs, device=dev)).cpu().numpy()
+        ep["physics"][active, t] = venv.physics_states(active)
+        next_obs = venv.step_some(active, action[active])
+        ep["observation"][active, t], ep["action"][active, t] = obs[active], action[active]
+        ep["next_observation"][active, t] = next_obs
+        obs[active] = next_obs
+        taken += len(active)
+        for i in active[t == T - 1]:  # finished episodes enter the replay, in order of completion
+            sl = slice(filled, filled + T)
+            for k, v in ep.items():
+                buf[k][sl] = v[i]
+            buf["episode"][sl], buf["step"][sl] = done_eps, np.arange(T)
+            filled, done_eps = filled + T, done_eps + 1
+            bar.update(T)
+        # learn once the random seed steps are taken and a finished episode is in the replay
+        if learner is not None and taken >= rnd_cfg.seed_steps and filled:
+            debt += len(active) / rnd_cfg.update_every
+            while debt >= 1:
+                debt -= 1
+                idx = _sample_nstep(rng, max(0, filled - rnd_cfg.replay_size), filled, rnd_cfg.nstep,
+                                    rnd_cfg.batch_size)
+                batch = [torch.as_tensor(a, device=dev) for a in
+                         (buf["observation"][idx], buf["action"][idx],
+                          buf["next_observation"][idx + rnd_cfg.nstep - 1])]
+                last_metrics = learner.update(*batch, disc)
+                updates += 1
+        if step % 500 == 499 and last_metrics:
+            bar.set_postfix({k: f"{float(v):.3g}" for k, v in last_metrics.items()}, refresh=False)
     bar.close()
-    seconds = time.perf_counter() - t0
     meta = {"context": ctx.name, "obstacles": [dataclasses.asdict(b) for b in ctx.obstacles], "seed": seed,
             "agent": agent, "rnd": dataclasses.asdict(rnd_cfg) if learner else None, "steps": total,
-            "n_envs": n_envs, "updates": updates, "seconds": round(seconds, 2), "code_version": code_version()}
-    return Dataset(**buf, meta=meta)
+            "n_envs": n_envs, "stagger": stagger, "updates": updates, "code_version": code_version()}
+    ds = Dataset(**buf, meta=meta)
+    ds.timing = {"seconds": round(time.perf_counter() - t0, 2), **machine_info()}
+    return ds
+
+
+def machine_info() -> dict:
+    """CPU model and torch thread count: every reported time says where it was measured."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as fh:
+            cpu = next((ln.split(":", 1)[1].strip() for ln in fh if ln.startswith("model name")), cpu)
+    except OSError:
+        pass
+    return {"cpu": cpu, "cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
+            "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None}
 
 
 def collect_cached(context: envs.Context, steps: int, cfg: DataConfig, cache_dir: str | os.PathLike,
                    agent: str | None = None, progress: bool = True) -> Dataset:
     """`collect`, resumable per context: a finished collection is cached under a hash of its settings
-    (the context's geometry included), so a re-run after an interruption skips what is already done."""
+    (the context's geometry included), so a re-run after an interruption skips what is already done.
+    Its timing is kept beside it (`.json`), not in the dataset, so identical collections are identical files."""
     agent = agent or cfg.agent
     key = {"context": dataclasses.asdict(context), "steps": steps, "n_envs": cfg.n_envs, "seed": cfg.seed,
-           "agent": agent, "rnd": dataclasses.asdict(cfg.rnd) if agent == "rnd" else None}
+           "agent": agent, "rnd": dataclasses.asdict(cfg.rnd) if agent == "rnd" else None,
+           "stagger": cfg.stagger, "collector": COLLECTOR_VERSION}
     path = Path(cache_dir) / f"{context.name}-{agent}-{common.config_hash(key)}.npz"
+    timing_path = path.with_suffix(".json")
     if path.exists():
         try:
-            return load_dataset(path)
+            ds = load_dataset(path)
+            ds.timing = common.read_json(timing_path) if timing_path.exists() else {}
+            return ds
         except DatasetError as e:  # a corrupt cache entry is re-collected, never trusted
             print(f"ignoring cache entry: {e}")
-    ds = collect(context, steps, cfg.n_envs, cfg.seed, agent, cfg.rnd, cfg.device, progress)
+    ds = collect(context, steps, cfg.n_envs, cfg.seed, agent, cfg.rnd, cfg.device, progress, cfg.stagger)
     save_dataset(path, ds)
+    common.write_json(timing_path, ds.timing)
     return ds
+
+
+def _collect_job(args: tuple) -> Dataset:
+    context, steps, cfg, cache_dir, agent, threads = args
+    torch.set_num_threads(threads)
+    return collect_cached(context, steps, cfg, cache_dir, agent, progress=False)
+
+
+def collect_many(jobs: list[tuple[envs.Context, int, str | None]], cfg: DataConfig,
+                 cache_dir: str | os.PathLike, progress: bool = True) -> list[Dataset]:
+    """`collect_cached` for several (context, steps, agent) jobs, `cfg.workers` processes side by side.
+
+    Each worker runs one collection at a time with one torch thread, so a collection's result does not
+    depend on how many run at once (bit-identical to `workers: 1`, `runtime.threads: 1`).
+    """
+    if cfg.workers <= 1:
+        return [collect_cached(c, s, cfg, cache_dir, a, progress) for c, s, a in jobs]
+    import concurrent.futures as cf
+    import multiprocessing as mp
+
+    args = [(c, s, cfg, cache_dir, a, 1) for c, s, a in jobs]
+    with cf.ProcessPoolExecutor(cfg.workers, mp_context=mp.get_context("spawn")) as pool:
+        futures = [pool.submit(_collect_job, x) for x in args]
+        with tqdm(total=len(futures), desc=f"collections ({cfg.workers} workers)", disable=not progress) as bar:
+            for _ in cf.as_completed(futures):
+                bar.update(1)
+        return [f.result() for f in futures]
 
 
 def binned_mean(xy: np.ndarray, values: np.ndarray, cell: float) -> np.ndarray:

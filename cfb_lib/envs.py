@@ -11,6 +11,7 @@ from __future__ import annotations
 import collections
 import dataclasses
 import os
+import re
 from typing import Iterable, Sequence
 
 os.environ.setdefault("MUJOCO_GL", "disable")  # no rendering needed; avoids a GLFW probe on headless machines
@@ -69,6 +70,26 @@ class Box:
         return np.hypot(d[..., 0], d[..., 1]) < inflate if inflate > 0 else np.all(d == 0.0, axis=-1)
 
 
+CONTEXT_NAME = re.compile(r"[a-z][a-z0-9_]{0,39}")
+"""context names: they name files (data/datasets/<name>.npz, models, checkpoints), so plain identifiers only"""
+DERIVED_SUFFIXES = ("_inference",)
+"""suffixes the pipeline appends to a context's name for its own files (<name>_inference.npz)"""
+
+
+def check_context_name(name: str) -> str:
+    """Return `name` if it can safely name a context's files, else raise ValueError saying why."""
+    if not isinstance(name, str) or not CONTEXT_NAME.fullmatch(name):
+        raise ValueError(f"context name {name!r} is not allowed: use a lower-case letter, then up to 39 lower-case "
+                         "letters, digits or _ (the name becomes part of file names such as "
+                         "data/datasets/<name>.npz)")
+    for suffix in DERIVED_SUFFIXES:
+        if name.endswith(suffix):
+            raise ValueError(f"context name {name!r} is not allowed: names ending in {suffix!r} would collide "
+                             f"with the files the pipeline derives from another context's name "
+                             f"(data/datasets/<name>{suffix}.npz)")
+    return name
+
+
 # ExORL's cross: two bars of half-length 0.18 and half-width 0.02 through the origin.
 CROSS = (Box((0.0, 0.0), (0.18, 0.02)), Box((0.0, 0.0), (0.02, 0.18)))
 
@@ -82,6 +103,7 @@ class Context:
     task: str | None = None
 
     def __post_init__(self) -> None:
+        check_context_name(self.name)
         obstacles = tuple(b if isinstance(b, Box) else Box(**b) for b in self.obstacles)
         object.__setattr__(self, "obstacles", obstacles)
         if self.task is not None and self.task not in TARGETS:
@@ -90,6 +112,11 @@ class Context:
             raise ValueError(
                 f"context {self.name!r}: the obstacles cover the whole spawn area "
                 f"[{SPAWN_LOW[0]}, {SPAWN_HIGH[0]}] x [{SPAWN_LOW[1]}, {SPAWN_HIGH[1]}]"
+            )
+        if self.task is not None and self.obstacles and not target_reachable(self, self.task):
+            raise ValueError(
+                f"context {self.name!r}: the target of {self.task} at {TARGETS[self.task]} cannot be reached "
+                "from the spawn area (the obstacles seal its room or cover it)"
             )
 
     @property
@@ -118,6 +145,12 @@ _g = np.linspace(0.0, 1.0, 29)
 _SPAWN_PROBE = np.stack(np.meshgrid(_g, _g), -1).reshape(-1, 2) * (SPAWN_HIGH - SPAWN_LOW) + SPAWN_LOW
 
 
+def target_reachable(context: Context, task: str, cell: float = 0.01) -> bool:
+    """Whether `task`'s target cell is free and 4-connected to the spawn area (`reachable_mask`, `cell` m)."""
+    iy, ix = cells_of(np.asarray(TARGETS[check_task(task)])[None], cell)
+    return bool(reachable_mask(context, cell)[iy[0], ix[0]])
+
+
 def context_from_dict(name: str, spec: dict) -> Context:
     """Build a Context from its params.yaml entry: {task: ..., obstacles: [{center: [x, y], half_size: [hx, hy]}]}."""
     if not isinstance(spec, dict):
@@ -140,9 +173,18 @@ def load_contexts(params: dict | None = None) -> dict[str, Context]:
 
         params = config.load_params()
     spec = params.get("contexts")
-    if not spec:
+    if spec is None:
         raise ValueError("params.yaml has no `contexts` section")
-    return {name: context_from_dict(name, s) for name, s in spec.items()}
+    if not isinstance(spec, dict):
+        raise ValueError(f"contexts: expected a mapping of context names to {{task, obstacles}}, got {spec!r}")
+    contexts = {name: context_from_dict(name, s) for name, s in spec.items()}
+    if "train" not in contexts or len(contexts) < 2:
+        raise ValueError(f"the contexts section needs a `train` context and at least one test context "
+                         f"(it has: {', '.join(contexts) or 'none'})")
+    for c in contexts.values():
+        if c.name != "train" and c.task is None:
+            raise ValueError(f"context {c.name!r}: a test context needs a task (one of {', '.join(TASKS)})")
+    return contexts
 
 
 def get_context(context: str | Context, params: dict | None = None) -> Context:
@@ -332,9 +374,30 @@ class VectorEnv:
         rew = reward(self.task, obs, actions, self.reward_kind, self.margin)
         return obs, rew, self.t >= EPISODE_STEPS
 
-    def physics_states(self) -> np.ndarray:
-        """[n, 4] float64 physics states (qpos x, y, qvel x, y)."""
-        return np.stack([e.physics.get_state() for e in self.envs])
+    def physics_states(self, idx: Sequence[int] | None = None) -> np.ndarray:
+        """[n, 4] float64 physics states (qpos x, y, qvel x, y), of the environments `idx` if given."""
+        chosen = self.envs if idx is None else [self.envs[i] for i in idx]
+        return np.stack([e.physics.get_state() for e in chosen])
+
+    def reset_some(self, idx: Sequence[int]) -> np.ndarray:
+        """Reset only the environments `idx` (each one's own seeded spawn): their observations [k, 4]."""
+        for i in idx:
+            self.envs[i].reset()
+        return self._obs_of(idx)
+
+    def step_some(self, idx: Sequence[int], actions: np.ndarray) -> np.ndarray:
+        """Step only the environments `idx` with actions [k, 2]: their next observations [k, 4].
+
+        For collectors whose environments run out of phase (staggered episodes); the caller keeps time.
+        """
+        for i, a in zip(idx, np.asarray(actions, dtype=np.float64)):
+            self.envs[i].physics.set_control(a)
+            self.envs[i].physics.step()
+        return self._obs_of(idx)
+
+    def _obs_of(self, idx: Sequence[int]) -> np.ndarray:
+        return np.stack([np.concatenate([self.envs[i].physics.data.qpos, self.envs[i].physics.data.qvel])
+                         for i in idx]).astype(np.float32)
 
 
 def grid_centers(cell: float) -> tuple[np.ndarray, np.ndarray]:

@@ -34,6 +34,7 @@ import torch.nn.functional as nnf
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
+from cfb_lib import common
 from cfb_lib.common import (EXTENDABLE_KEYS, atomic_write_text, check_not_longer, get_device, load_checkpoint,
                             save_checkpoint)
 from cfb_lib.config import from_dict, to_dict
@@ -469,6 +470,11 @@ def write_curve(path, curve: list[dict]) -> Path:
     return atomic_write_text(path, buf.getvalue())
 
 
+def data_fingerprint(data: dict[str, np.ndarray]) -> str:
+    """Fingerprint of the arrays FB trains on (observation, action, next_observation as float32)."""
+    return common.data_fingerprint({k: np.asarray(data[k], dtype=np.float32) for k in DATA_KEYS})
+
+
 def _dataset(cfg: FBConfig, data: dict, device: torch.device) -> dict[str, Tensor]:
     dims = {"observation": cfg.arch.obs_dim, "action": cfg.arch.action_dim, "next_observation": cfg.arch.obs_dim}
     out, n = {}, None
@@ -492,11 +498,14 @@ def train(cfg: FBConfig, data: dict[str, np.ndarray], out_dir, *, eval_fn: Calla
     Writes out_dir/curve.csv (every log_every and eval_every updates), out_dir/checkpoint.pt (every
     checkpoint_every updates and at the end) and out_dir/model.pt (when num_steps are done). `eval_fn(model,
     step) -> {name: value}` is called every eval_every updates. `stop_after=k` stops once k updates are done
-    (counted from the start of training, not of this call), after writing a checkpoint.
+    (counted from the start of training, not of this call), after writing a checkpoint. The checkpoint
+    records the `data_fingerprint` of `data`; one made on other data is refused, never resumed (key out_dir
+    on the fingerprint with `common.run_dir` to get a fresh folder instead).
     """
     out_dir = Path(out_dir)
     device = get_device(cfg.device)
     ds = _dataset(cfg, data, device)
+    fingerprint = data_fingerprint(data)
     n_data = ds["observation"].shape[0]
     agent = FBAgent(cfg, device)
     gen = torch.Generator(device=device)
@@ -514,6 +523,10 @@ def train(cfg: FBConfig, data: dict[str, np.ndarray], out_dir, *, eval_fn: Calla
         if diff:
             raise ValueError(f"{ckpt_path} was written with a different config; delete it to start afresh. "
                              f"Differences: {'; '.join(diff)}")
+        if state.get("data") != fingerprint:
+            raise ValueError(f"{ckpt_path} was trained on other data (fingerprint {state.get('data')}, this data "
+                             f"{fingerprint}); it is not resumed: train in a folder keyed on the data "
+                             "(common.run_dir(..., fb.data_fingerprint(data)))")
         agent.load_state_dict(state["agent"])
         gen.set_state(state["generator"])
         step, curve = state["step"], list(state["curve"])
@@ -522,9 +535,9 @@ def train(cfg: FBConfig, data: dict[str, np.ndarray], out_dir, *, eval_fn: Calla
         loss_count = state["loss_count"]
 
     def checkpoint() -> None:
-        save_checkpoint(ckpt_path, {"format": CHECKPOINT_FORMAT, "config": to_dict(cfg), "step": step,
-                                    "agent": agent.state_dict(), "generator": gen.get_state(), "curve": curve,
-                                    "loss_sum": loss_sum.cpu(), "loss_count": loss_count})
+        save_checkpoint(ckpt_path, {"format": CHECKPOINT_FORMAT, "config": to_dict(cfg), "data": fingerprint,
+                                    "step": step, "agent": agent.state_dict(), "generator": gen.get_state(),
+                                    "curve": curve, "loss_sum": loss_sum.cpu(), "loss_count": loss_count})
 
     # Non-finite losses are tracked on the device (first bad step per loss) and checked at log time.
     bad_step = torch.full((len(LOSS_NAMES),), -1, dtype=torch.long, device=device)

@@ -113,10 +113,23 @@ class RND(nn.Module):
             p.requires_grad_(False)
         self.apply(_init)
 
+    def embed(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(normalised, clamped inputs [n, obs_dim], frozen target features [n, rep_dim]).
+
+        In train mode the BatchNorm normalises with the batch's own statistics, so for one batch both are
+        the same before and after a predictor step: the update computes them once.
+        """
+        x = torch.clamp(self.normalize(obs), -self.obs_clip, self.obs_clip)
+        with torch.no_grad():
+            return x, self.target(x)
+
+    def error(self, x: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """Prediction error per row [n, 1] of the predictor on embedded inputs."""
+        return torch.square(target - self.predictor(x)).mean(-1, keepdim=True)
+
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """Prediction error per row [n, 1] (updates the running normalisation in train mode)."""
-        x = torch.clamp(self.normalize(obs), -self.obs_clip, self.obs_clip)
-        return torch.square(self.target(x) - self.predictor(x)).mean(-1, keepdim=True)
+        return self.error(*self.embed(obs))
 
 
 class RunningStd:
@@ -170,13 +183,15 @@ class RNDAgent:
     def update(self, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor,
                discount: torch.Tensor) -> dict[str, torch.Tensor]:
         """One update of RND predictor, critic and actor on a batch; `discount` is gamma^n per row [n, 1]."""
-        # RND predictor on the batch observations; intrinsic reward of reaching next_obs (as URLB).
-        rnd_loss = self.rnd(obs).mean()
+        # RND predictor step on the batch observations, then URLB's intrinsic reward: the (updated)
+        # predictor's error on those same observations `obs`, normalised by its running std.
+        x, tgt = self.rnd.embed(obs)  # [n, obs_dim], [n, rep_dim]
+        rnd_loss = self.rnd.error(x, tgt).mean()
         self.rnd_opt.zero_grad(set_to_none=True)
         rnd_loss.backward()
         self.rnd_opt.step()
         with torch.no_grad():
-            err = self.rnd(next_obs)  # [n, 1]
+            err = self.rnd.error(x, tgt)  # [n, 1]
             reward = self.cfg.rnd_scale * err / (self.intr_std.update(err) + 1e-8)
             next_action = self._noisy(self.actor(next_obs), clip=self.cfg.stddev_clip)
             tq1, tq2 = self.critic_target(next_obs, next_action)

@@ -49,6 +49,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
+from cfb_lib import common
 from cfb_lib.common import (EXTENDABLE_KEYS, atomic_write_text, check_not_longer, get_device, load_checkpoint,
                             save_checkpoint)
 from cfb_lib.config import from_dict
@@ -316,10 +317,6 @@ class LAPBuffer:
         self.block_sum = self.blocks.sum(1, dtype=torch.float64)
         self.max_priority = state["max_priority"].to(self.device).clone()
 
-    def fingerprint(self) -> list[float]:
-        """Per-column float64 sums of the data, to tell a checkpoint made on other data."""
-        return self.rows.sum(0, dtype=torch.float64).tolist()
-
 
 def _check_data(data: dict[str, np.ndarray]) -> tuple[np.ndarray, ...]:
     """Validated float32 arrays (s [N,o], a [N,a], r [N], s' [N,o], not_done [N])."""
@@ -349,6 +346,12 @@ def _check_data(data: dict[str, np.ndarray]) -> tuple[np.ndarray, ...]:
     if np.abs(act).max() > 1.0 + 1e-6:
         raise ValueError(f"TD7 data: actions must lie in [-1, 1] (max |a| = {np.abs(act).max():.4g})")
     return obs, act, rew, nxt, nd
+
+
+def data_fingerprint(data: dict[str, np.ndarray]) -> str:
+    """Fingerprint of the arrays TD7 trains on (s, a, r, s', not_done as validated float32)."""
+    names = ("observation", "action", "reward", "next_observation", "not_done")
+    return common.data_fingerprint(dict(zip(names, _check_data(data))))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -617,13 +620,6 @@ def _config_diff(saved: dict[str, Any], now: dict[str, Any]) -> list[str]:
             for k in keys if saved.get(k, "<absent>") != now.get(k, "<absent>")]
 
 
-def _same_data(a: dict[str, Any], b: dict[str, Any]) -> bool:
-    """Same row count and dims, column sums equal up to float64 summation-order rounding."""
-    if any(a[k] != b[k] for k in ("n", "obs_dim", "act_dim")) or len(a["sums"]) != len(b["sums"]):
-        return False
-    return all(math.isclose(x, y, rel_tol=1e-9, abs_tol=1e-9) for x, y in zip(a["sums"], b["sums"]))
-
-
 def _raise_if_bad(bad_step: Tensor) -> None:
     """bad_step [3]: first update at which each loss was non-finite (-1: never)."""
     bad = bad_step.tolist()
@@ -643,7 +639,8 @@ def train(cfg: TD7Config, data: dict[str, np.ndarray], out_dir: str | Path, *,
     Writes `out_dir/curve.csv` (step, losses, and the columns of `eval_fn(agent, step)`, called every
     `eval_every` updates and at the end) and `out_dir/checkpoint.pt` (every `checkpoint_every` updates,
     at the end and at `stop_after`). `stop_after=k` stops once k updates in total are done (to test
-    resumption). A NaN / inf loss raises FloatingPointError naming the first bad update and loss.
+    resumption). A NaN / inf loss raises FloatingPointError naming the first bad update and loss. The
+    checkpoint records the `data_fingerprint` of `data`; one made on other data is refused, never resumed.
     """
     out_dir = Path(out_dir)
     ckpt_path, curve_path = out_dir / "checkpoint.pt", out_dir / "curve.csv"
@@ -651,7 +648,7 @@ def train(cfg: TD7Config, data: dict[str, np.ndarray], out_dir: str | Path, *,
     buffer = LAPBuffer(data, device, cfg.alpha, cfg.min_priority)
     agent = TD7Agent(cfg, buffer.obs_dim, buffer.act_dim, device=device)
     fingerprint = {"n": buffer.n, "obs_dim": buffer.obs_dim, "act_dim": buffer.act_dim,
-                   "sums": buffer.fingerprint()}
+                   "sha": data_fingerprint(data)}
     curve: list[dict[str, Any]] = []
     cfg_dict = _config_dict(cfg)
 
@@ -665,9 +662,10 @@ def train(cfg: TD7Config, data: dict[str, np.ndarray], out_dir: str | Path, *,
         if state.get("device_type") != device.type:
             raise ValueError(f"{ckpt_path} was written on {state.get('device_type')}, this run uses "
                              f"{device.type}: generator states do not carry over between device types")
-        if not _same_data(state["data"], fingerprint):
-            raise ValueError(f"{ckpt_path} was written for different data (rows / dims / column sums "
-                             f"differ: {state['data']['n']} vs {buffer.n} rows)")
+        if state.get("data") != fingerprint:
+            raise ValueError(f"{ckpt_path} was trained on other data ({state.get('data')} vs {fingerprint}); it "
+                             "is not resumed: train in a folder keyed on the data "
+                             "(common.run_dir(..., td7.data_fingerprint(data)))")
         agent.load_state_dict(state["agent"])
         buffer.load_state_dict(state["buffer"])
         curve = list(state["curve"])

@@ -113,55 +113,84 @@ if not own["straight loses >= half"].all():
 # ## Exploration datasets
 #
 # An RND agent (URLB's DDPG + Random Network Distillation, reward-free) explores each context with
-# `data.n_envs` environments stepped side by side. The train dataset can instead be ExORL's own RND buffer
-# (`data.exorl_dir`), when it is on disk. Finished collections are cached, so an interrupted stage
+# `data.n_envs` environments stepped side by side. Their episodes start at evenly spread phases
+# (`data.stagger`), so that side-by-side episodes are run by different snapshots of the learning policy
+# rather than being near-copies of one another; as in URLB, an episode enters the replay once it is
+# finished. `data.workers` collections run side by side in separate processes (one torch thread each, so
+# the result does not depend on how many run at once). The train dataset can instead be ExORL's own RND
+# buffer (`data.exorl_dir`), when it is on disk. Finished collections are cached, so an interrupted stage
 # resumes with the contexts still missing.
 
 # %%
-datasets, seconds = {}, {}
+jobs = [(ctx, CFG.train_steps if ctx.name == "train" else CFG.test_steps, None) for ctx in CONTEXTS.values()
+        if not (ctx.name == "train" and CFG.exorl_dir)]
+baseline_jobs = [(ctx, steps if CFG.random_baseline_steps < 0 else CFG.random_baseline_steps, "random")
+                 for ctx, steps, _ in jobs if CFG.random_baseline_steps != 0]
+t0 = time.perf_counter()
+collected = data_lib.collect_many(jobs + baseline_jobs, CFG, CACHE_DIR, progress=progress)
+collection_wall = time.perf_counter() - t0
+rnd_sets = {ctx.name: ds for (ctx, _, _), ds in zip(jobs, collected[:len(jobs)])}
+random_sets = {ctx.name: ds for (ctx, _, _), ds in zip(baseline_jobs, collected[len(jobs):])}
+datasets, seconds, inference = {}, {}, {}
 for ctx in CONTEXTS.values():
-    t0 = time.perf_counter()
     if ctx.name == "train" and CFG.exorl_dir:
+        t0 = time.perf_counter()
         ds = data_lib.load_exorl(CFG.exorl_dir)
+        ds.timing = {"seconds": time.perf_counter() - t0}
     else:
-        steps = CFG.train_steps if ctx.name == "train" else CFG.test_steps
-        ds = data_lib.collect_cached(ctx, steps, CFG, CACHE_DIR, progress=progress)
+        ds = rnd_sets[ctx.name]
     data_lib.save_dataset(f"{DATA_DIR}/{ctx.name}.npz", ds)
     datasets[ctx.name] = ds
-    seconds[ctx.name] = ds.meta.get("seconds", time.perf_counter() - t0)
+    seconds[ctx.name] = ds.timing.get("seconds", float("nan"))
     if ctx.name != "train":
-        inf = data_lib.subsample(ds, CFG.inference_size, CFG.seed)
-        data_lib.save_dataset(f"{DATA_DIR}/{ctx.name}_inference.npz", inf)
+        inference[ctx.name] = data_lib.subsample(ds, CFG.inference_size, CFG.seed)
+        data_lib.save_dataset(f"{DATA_DIR}/{ctx.name}_inference.npz", inference[ctx.name])
 pd.DataFrame({"transitions": {k: len(v) for k, v in datasets.items()}, "collection seconds": seconds})
 
 # %% [markdown]
-# ## Coverage
+# ## Coverage and room shares
 #
-# The fraction of reachable free-space cells (2 cm grid, cells connected to the spawn area) that a
-# dataset visits, for RND and for uniform-random actions on the same budget.
+# * coverage: the fraction of reachable free-space cells (2 cm grid, cells connected to the spawn area)
+#   that a dataset visits at least once, for RND and for uniform-random actions on the same budget;
+# * dense coverage: the fraction visited at least 5 times (a dataset, not a single path, covers them);
+# * room shares: the fraction of transitions whose next state lies in each room (split at x = 0, y = 0);
+#   for a test context, its target room's share in the full dataset and in the dynamics-inference sample.
 
 # %%
-cov = {}
+cov, dense, rooms, target_share = {}, {}, {}, {}
 for name, ds in datasets.items():
     ctx = CONTEXTS[name]
-    row = {"rnd": data_lib.coverage(ds, ctx, CFG.coverage_cell)}
-    budget = len(ds) if CFG.random_baseline_steps < 0 else CFG.random_baseline_steps
-    if budget > 0:
-        rand = data_lib.collect_cached(ctx, budget, CFG, CACHE_DIR, agent="random", progress=progress)
-        row["random"] = data_lib.coverage(rand, ctx, CFG.coverage_cell)
-    cov[name] = row
-coverage = pd.DataFrame(cov).T
+    cov[name] = {"rnd": data_lib.coverage(ds, ctx, CFG.coverage_cell)}
+    if name in random_sets:
+        cov[name]["random"] = data_lib.coverage(random_sets[name], ctx, CFG.coverage_cell)
+    dense[name] = data_lib.dense_coverage(ds, ctx, CFG.coverage_cell)
+    rooms[name] = data_lib.room_share(ds)
+    if ctx.task:
+        room = data_lib.target_room(ctx.task)
+        target_share[name] = {"room": room, "full": rooms[name][room],
+                              "inference": data_lib.room_share(inference[name])[room]}
+coverage = pd.DataFrame(cov).T.assign(dense_rnd=pd.Series(dense))
+display_rooms = pd.DataFrame(rooms).T
 coverage.round(3)
+
+# %%
+display_rooms.round(3)
+
+# %%
+pd.DataFrame(target_share).T
 
 # %% [markdown]
 # ## State occupancy of the datasets (Figure 3)
 
 # %%
-fig, axes = plt.subplots(1, len(datasets), figsize=(2.6 * len(datasets) + 0.8, 3.1))
+fig, axes = plt.subplots(1, len(datasets), figsize=(2.6 * len(datasets) + 0.8, 3.5))
 for ax, (name, ds) in zip(np.atleast_1d(axes), datasets.items()):
     im = plots.heatmap(ax, data_lib.occupancy(ds.next_observation[:, :2], 0.01), 0.01)
     plots.draw_maze(ax, CONTEXTS[name], spawn=False,
                     title=f"{plots.context_title(name)}\n{len(ds) / 1e3:,.0f}k transitions\ncoverage {cov[name]['rnd']:.0%}")
+    sh = rooms[name]
+    ax.set_xlabel(f"TL {sh['top_left']:.2f}  TR {sh['top_right']:.2f}\nBL {sh['bottom_left']:.2f}  "
+                  f"BR {sh['bottom_right']:.2f}", fontsize=8)
 fig.colorbar(im, ax=axes, shrink=0.8, label="log10(1 + visits), 1 cm cells")
 plots.savefig(fig, "fig3_datasets")
 plt.show()
@@ -172,7 +201,14 @@ metrics = {
     "inference_size": CFG.inference_size,
     "collection_seconds": {k: round(float(v), 1) for k, v in seconds.items()},
     "collection_seconds_total": round(float(sum(seconds.values())), 1),
+    "collection_wall_seconds": round(float(collection_wall), 1),
+    "machine": {**data_lib.machine_info(), "workers": CFG.workers},  # of this process
+    "collection_timing": {k: v.timing for k, v in datasets.items()},  # seconds, CPU, threads of each collection
     "coverage": {k: {m: round(float(x), 4) for m, x in row.items()} for k, row in cov.items()},
+    "dense_coverage": {k: round(float(v), 4) for k, v in dense.items()},
+    "room_share": {k: {r_: round(float(v), 4) for r_, v in row.items()} for k, row in rooms.items()},
+    "target_room_share": {k: {"room": v["room"], "full": round(float(v["full"]), 4),
+                              "inference": round(float(v["inference"]), 4)} for k, v in target_share.items()},
     "calibration": {f"{r_['context']}/{r_['task']}": {k: round(v, 1) for k, v in r_.items() if k.startswith(("planner", "straight"))}
                     for r_ in calib.to_dict("records")},
     "agent": CFG.agent,

@@ -65,12 +65,15 @@ def eval_fn(model, step):
 # %% [markdown]
 # ## Pretraining
 #
-# Checkpoints go to `data/checkpoints/` under a hash of the configuration, outside the stage's outputs, so
-# an interrupted `dvc repro` resumes where it stopped. `num_steps` is not part of the hash: raising it continues
-# the finished shorter run (same result as one long run); the finished model is `data/models/fb/seed<seed>.pt`.
+# Checkpoints go to `data/checkpoints/` under a hash of the configuration and of the train data's content
+# (`fb.data_fingerprint`), outside the stage's outputs, so an interrupted `dvc repro` resumes where it stopped
+# and a run on other data starts in a new folder (the old one is left alone). `num_steps` is not part of the
+# hash: raising it continues the finished shorter run (same result as one long run); the finished model is
+# `data/models/fb/seed<seed>.pt`.
 
 # %%
-run_dir = common.run_dir("data/checkpoints", f"fb_seed{seed}", config.to_dict(CFG))
+run_dir = common.run_dir("data/checkpoints", f"fb_seed{seed}", config.to_dict(CFG),
+                         fb_lib.data_fingerprint(TRAIN.arrays()))
 t0 = time.perf_counter()
 model = fb_lib.train(CFG, TRAIN.arrays(), run_dir, eval_fn=eval_fn, progress=progress)
 train_seconds = time.perf_counter() - t0

@@ -47,13 +47,14 @@ INFERENCE = {c.name: data.load_dataset(f"data/datasets/{c.name}_inference.npz") 
 pd.Series({c: len(d) for c, d in INFERENCE.items()}, name="test-context transitions").to_frame().T
 
 # %%
-clfs, summary = {}, {}
+clfs, summary, fingerprints = {}, {}, {}
 for ctx in TEST:
     clf, m = clf_lib.train_classifiers(CFG, TRAIN.arrays(), INFERENCE[ctx.name].arrays(), progress=progress)
     clf_lib.save_classifier(clf, f"data/models/clf/seed{seed}/{ctx.name}.pt")
     clfs[ctx.name] = clf
     summary[ctx.name] = {k: m[k] for k in ("heldout_acc_sa", "heldout_acc_trans", "final_loss_sa",
                                            "final_loss_trans", "seconds", "ms_per_update")}
+    fingerprints[ctx.name] = m["data_fingerprint"]  # of the (train, inference) data, also in the saved file
 pd.DataFrame(summary).round(4)
 
 # %% [markdown]
@@ -103,5 +104,6 @@ plots.savefig(fig, f"clf_rewards_seed{seed}")
 plt.show()
 
 # %%
-common.write_json(f"metrics/clf_seed{seed}.json", {"seed": seed, "contexts": summary})
+common.write_json(f"metrics/clf_seed{seed}.json", {"seed": seed, "contexts": summary,
+                                                   "data_fingerprints": fingerprints})
 pd.DataFrame(summary).round(4)

@@ -44,7 +44,7 @@ common.setup_torch(config.from_dict(common.RuntimeConfig, P["runtime"], "runtime
 ENV = config.from_dict(ev.EnvConfig, P["env"], "env")
 EVAL = config.from_dict(ev.EvalConfig, P["evaluation"], "evaluation")
 CFB = config.from_dict(cfb_lib.CFBConfig, P["cfb"], "cfb")
-SEEDS = list(P["seeds"])
+SEEDS = config.parse_seeds(P["seeds"])  # distinct seeds: a repeat would count one run twice
 CONTEXTS = envs.load_contexts({"contexts": P["contexts"]})
 TEST = [c for c in CONTEXTS.values() if c.name != "train"]
 TRAIN = data.load_dataset("data/datasets/train.npz")
@@ -69,7 +69,7 @@ def policy(seed, task, classifier=None, labels=None):
 # %%
 records = []
 for s in SEEDS:
-    for task in P["train_tasks"]:  # train context: Δr = 0, CFB = FB
+    for task in config.parse_train_tasks(P["train_tasks"]):  # train context: Δr = 0, CFB = FB
         r = ev.evaluate(policy(s, task), "train", task, EVAL.rollouts, EVAL.eval_seed, ENV.reward, ENV.dense_margin)
         records += ev.return_records("FB", "train", task, s, r) + ev.return_records("CFB", "train", task, s, r)
     for ctx in TEST:
@@ -107,7 +107,7 @@ plt.show()
 # transitions K used for z inference (seed 0 model; classifiers retrained with `cfb.ablation_steps`).
 
 # %%
-actx = CONTEXTS[CFB.ablation_context]
+actx = cfb_lib.ablation_context(CONTEXTS, CFB.ablation_context)
 ainf = data.load_dataset(f"data/datasets/{actx.name}_inference.npz")
 base = config.from_dict(clf_lib.ClassifierConfig, {**P["classifiers"], "seed": s0}, "classifiers")
 abl = []

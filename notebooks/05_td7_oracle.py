@@ -13,7 +13,7 @@
 # Appendix B.3, Table 4) is trained offline on a context's full exploration dataset labelled with that
 # context's task reward: one oracle per test context (with its task) and one per train-context task of
 # Table 1. It sees test-context data with rewards, which FB and CFB never do, so it is an upper reference.
-# Checkpoints resume after an interruption, as for FB.
+# Checkpoints resume after an interruption, as for FB (keyed on the config and the data's content).
 
 # %% tags=["parameters"]
 runtime = None
@@ -43,7 +43,7 @@ EVAL = config.from_dict(ev.EvalConfig, P["evaluation"], "evaluation")
 CFG = config.from_dict(td7_lib.TD7Config, {**P["td7"], "seed": seed}, "td7")
 CONTEXTS = envs.load_contexts({"contexts": P["contexts"]})
 RUNS = [(c.name, c.task) for c in CONTEXTS.values() if c.name != "train"]
-RUNS += [("train", envs.check_task(t)) for t in P["train_tasks"]]
+RUNS += [("train", t) for t in config.parse_train_tasks(P["train_tasks"])]
 pd.DataFrame(RUNS, columns=["context", "task"])
 
 # %% [markdown]
@@ -64,7 +64,9 @@ for ctx_name, task in RUNS:
                         EVAL.eval_seed + 1_000_000, ENV.reward, ENV.dense_margin)
         return {"return": float(np.mean(r))}
 
-    run_dir = common.run_dir("data/checkpoints", f"td7_{ctx_name}_{task}_seed{seed}", config.to_dict(CFG), len(ds))
+    # checkpoint folder keyed on the config and the labelled data's content: other data, new folder
+    run_dir = common.run_dir("data/checkpoints", f"td7_{ctx_name}_{task}_seed{seed}", config.to_dict(CFG),
+                             td7_lib.data_fingerprint(arrays))
     t0 = time.perf_counter()
     agent = td7_lib.train(CFG, arrays, run_dir, eval_fn=eval_fn, progress=progress)
     seconds[f"{ctx_name}/{task}"] = round(time.perf_counter() - t0, 1)

@@ -34,9 +34,11 @@ P = config.fill(env=env, contexts=contexts, evaluation=evaluation, seeds=seeds, 
 ENV = config.from_dict(ev.EnvConfig, P["env"], "env")
 EVAL = config.from_dict(ev.EvalConfig, P["evaluation"], "evaluation")
 CONTEXTS = envs.load_contexts({"contexts": P["contexts"]})
-ROWS = [("train", t) for t in P["train_tasks"]] + [(c.name, c.task) for c in CONTEXTS.values() if c.name != "train"]
+SEEDS = config.parse_seeds(P["seeds"])  # distinct seeds: a repeat would count one run twice
+ROWS = [("train", t) for t in config.parse_train_tasks(P["train_tasks"])]
+ROWS += [(c.name, c.task) for c in CONTEXTS.values() if c.name != "train"]
 records = common.read_json("metrics/cfb_returns.json")["returns"]
-for s in P["seeds"]:
+for s in SEEDS:
     records += common.read_json(f"metrics/td7/seed{s}.json")["returns"]
 for ctx, task in ROWS:  # the planner is deterministic given the spawn: one set of the evaluation spawns
     r = ev.evaluate(planner.shortest_path(CONTEXTS[ctx], task), CONTEXTS[ctx], task, EVAL.rollouts, EVAL.eval_seed,

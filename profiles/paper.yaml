@@ -2,7 +2,8 @@
 data:
   train_steps: 10000000  # ExORL's RND buffer size (use data.exorl_dir to load the real one)
   test_steps: 5000000    # "an RND agent for 5 million timesteps" (Appendix A.2)
-  n_envs: 16
+  n_envs: 1              # URLB's single-environment loop
+  workers: 1
   rnd: {hidden: 1024, rnd_hidden: 1024, rnd_rep_dim: 512, batch_size: 1024, update_every: 2, seed_steps: 4000}
 seeds: [0, 1, 2, 3, 4]
 fb:                      # Table 3 (batch 512, d = 100 and gamma = 0.99 for the maze, 1M updates)

@@ -3,6 +3,7 @@ data:
   train_steps: 16000
   test_steps: 8000
   n_envs: 8
+  workers: 1
   rnd: {hidden: 64, rnd_hidden: 64, rnd_rep_dim: 64, batch_size: 64, update_every: 16, seed_steps: 2000}
   inference_size: 2000
   calibration_episodes: 4

@@ -208,6 +208,21 @@ def test_load_rejects_foreign_checkpoint(tmp_path):
         load_classifier(tmp_path / "other.pt")
 
 
+def test_saved_classifier_records_its_data_and_is_byte_identical(tmp_path):
+    """Issues 10.1 and 10.9: the file names the data it was trained on; identical runs, identical bytes."""
+    rng = np.random.default_rng(4)
+    train, test = sa_toy(300, rng, False), sa_toy(300, rng, True)
+    cfg = ClassifierConfig(hidden=16, num_steps=10, device="cpu", log_every=5, seed=7)
+    c1, m1 = train_classifiers(cfg, train, test, progress=False)
+    c2, _ = train_classifiers(cfg, train, test, progress=False)
+    c3, m3 = train_classifiers(cfg, train, sa_toy(300, rng, True), progress=False)
+    assert m1["data_fingerprint"] == c1.data_fingerprint and m3["data_fingerprint"] != m1["data_fingerprint"]
+    save_classifier(c1, tmp_path / "a" / "top_left.pt")
+    save_classifier(c2, tmp_path / "b" / "other_name.pt")
+    assert (tmp_path / "a" / "top_left.pt").read_bytes() == (tmp_path / "b" / "other_name.pt").read_bytes()
+    assert load_classifier(tmp_path / "a" / "top_left.pt").data_fingerprint == m1["data_fingerprint"]
+
+
 # ------------------------------------------------------------------------------------------------ seeding, sizes
 
 

@@ -1,5 +1,6 @@
 """Datasets: collection, save/load round trip, clear errors, the ExORL loader, sub-samples, coverage."""
 
+import dataclasses
 import json
 import zipfile
 
@@ -20,24 +21,44 @@ def small():
 
 
 def test_collect_shapes_episodes_and_transition_consistency(small):
-    assert len(small) == 2000  # whole episodes: 1 round x 2 envs x 1000 steps
+    assert len(small) == 2000  # whole episodes: 2 envs x 1 episode x 1000 steps
     assert small.meta["context"] == "top_middle" and small.meta["agent"] == "rnd"
-    assert small.meta["updates"] == pytest.approx((2000 - 500) / 8, abs=2)
-    assert set(np.unique(small.episode)) == {0, 1}
-    # rows are (step, env) ordered: the next row of the same env starts where this one ended
-    n = small.meta["n_envs"]
-    np.testing.assert_array_equal(small.observation[n:], small.next_observation[:-n])
+    # env 1 starts 500 steps late; learning waits for the first finished episode (env 0's, after 1500
+    # transitions taken), so only env 1's last 500 transitions are followed by updates: 500 / 8
+    assert small.meta["stagger"] and small.meta["updates"] == 500 // 8
+    np.testing.assert_array_equal(small.episode, np.repeat([0, 1], 1000))
+    np.testing.assert_array_equal(small.step, np.tile(np.arange(1000), 2))
+    # each episode is stored whole and in order: the next row starts where this one ended
+    for e in (0, 1):
+        rows = small.episode == e
+        np.testing.assert_array_equal(small.observation[rows][1:], small.next_observation[rows][:-1])
     # the physics state is the state at `observation`
     np.testing.assert_allclose(small.physics.astype(np.float32), small.observation, atol=1e-6)
     assert np.abs(small.action).max() <= 1.0
-    assert np.all(small.step[:n] == 0) and small.step.max() == 999
+    assert small.timing["seconds"] > 0 and "cpu" in small.timing
 
 
-def test_collect_is_deterministic():
-    a = data.collect("train", 1000, n_envs=1, seed=3, rnd_cfg=TINY, progress=False)
-    b = data.collect("train", 1000, n_envs=1, seed=3, rnd_cfg=TINY, progress=False)
-    np.testing.assert_array_equal(a.observation, b.observation)
-    np.testing.assert_array_equal(a.action, b.action)
+def test_episode_offsets_spread_over_one_episode():
+    np.testing.assert_array_equal(data.episode_offsets(4, stagger=True), [0, 250, 500, 750])
+    np.testing.assert_array_equal(data.episode_offsets(4, stagger=False), [0, 0, 0, 0])
+
+
+def test_staggered_envs_explore_differently_from_lock_step():
+    # lock-step: both envs see the same policy at the same phase; staggered: different phases
+    cfg = dataclasses.replace(TINY, seed_steps=0)
+    lock = data.collect("train", 4000, n_envs=2, seed=1, rnd_cfg=cfg, progress=False, stagger=False)
+    stag = data.collect("train", 4000, n_envs=2, seed=1, rnd_cfg=cfg, progress=False, stagger=True)
+    assert len(lock) == len(stag) == 4000
+    assert not lock.meta["stagger"] and lock.meta["updates"] != stag.meta["updates"]
+    # in lock-step, episodes finish in pairs: episode 2k and 2k+1 were run side by side
+    assert lock.meta["updates"] == (4000 - 2000) // 8
+
+
+def test_collect_is_deterministic_to_the_byte(tmp_path):
+    a = data.collect("train", 2000, n_envs=2, seed=3, rnd_cfg=TINY, progress=False)
+    b = data.collect("train", 2000, n_envs=2, seed=3, rnd_cfg=TINY, progress=False)
+    pa, pb = data.save_dataset(tmp_path / "a.npz", a), data.save_dataset(tmp_path / "b.npz", b)
+    assert pa.read_bytes() == pb.read_bytes()  # no timestamps or timings inside the file
 
 
 def test_save_load_round_trip(tmp_path, small):
@@ -155,9 +176,58 @@ def test_data_config_rejects_unknown_and_invalid_keys():
         config.from_dict(data.DataConfig, {"rnd": {"hiden": 3}}, "data")
 
 
-def test_collect_without_seed_steps_starts_learning_once_nstep_is_possible():
-    import dataclasses
-
-    ds = data.collect("train", 1000, n_envs=1, seed=0, rnd_cfg=dataclasses.replace(TINY, seed_steps=0),
+def test_collect_learns_only_from_finished_episodes():
+    # one environment, no seed steps: the replay is empty until the first episode ends (URLB adds an
+    # episode once finished), then one update per 8 transitions
+    ds = data.collect("train", 2000, n_envs=1, seed=0, rnd_cfg=dataclasses.replace(TINY, seed_steps=0),
                       progress=False)
-    assert ds.meta["updates"] == pytest.approx((1000 - (TINY.nstep + 1)) / TINY.update_every, abs=1)
+    assert ds.meta["updates"] == 1001 // TINY.update_every
+
+
+def test_room_share_and_target_room_on_hand_made_points():
+    xy = np.array([[-0.2, 0.2], [-0.1, 0.1], [0.2, 0.2], [-0.2, -0.2], [0.2, -0.2], [0.1, -0.01], [0.0, 0.0]])
+    # the origin counts as top right (x >= 0, y >= 0)
+    assert data.room_share(xy) == pytest.approx(
+        {"top_left": 2 / 7, "top_right": 2 / 7, "bottom_left": 1 / 7, "bottom_right": 2 / 7})
+    assert [data.target_room(t) for t in envs.TASKS] == ["top_left", "top_right", "bottom_left", "bottom_right"]
+    assert sum(data.room_share(np.random.default_rng(0).uniform(-0.29, 0.29, (100, 2))).values()) == pytest.approx(1)
+
+
+def test_dense_coverage_counts_cells_with_five_visits():
+    ctx = envs.get_context("train")
+    reach = envs.reachable_mask(ctx, 0.02)
+    xs, ys = envs.grid_centers(0.02)
+    X, Y = np.meshgrid(xs, ys)
+    every = np.stack([X[reach], Y[reach]], -1)  # one point per reachable cell centre
+    assert data.dense_coverage(every, ctx) == 0.0
+    assert data.dense_coverage(np.repeat(every, 5, axis=0), ctx) == pytest.approx(1.0)
+    half = len(every) // 2
+    pts = np.concatenate([np.repeat(every[:half], 5, axis=0), np.repeat(every[half:], 4, axis=0)])
+    assert data.dense_coverage(pts, ctx) == pytest.approx(half / len(every))
+    assert data.coverage(pts, ctx) == pytest.approx(1.0)
+
+
+def test_cached_collection_is_reused_and_a_changed_setting_invalidates_it(tmp_path):
+    cfg = data.DataConfig(n_envs=1, seed=0, rnd=TINY)
+    ctx = envs.get_context("train")
+    first = data.collect_cached(ctx, 1000, cfg, tmp_path, progress=False)
+    assert len(list(tmp_path.glob("*.npz"))) == 1 and len(list(tmp_path.glob("*.json"))) == 1
+    again = data.collect_cached(ctx, 1000, cfg, tmp_path, progress=False)
+    np.testing.assert_array_equal(first.observation, again.observation)
+    assert again.timing["seconds"] == first.timing["seconds"]  # read back from the cache, not re-measured
+    lock = data.collect_cached(ctx, 1000, dataclasses.replace(cfg, stagger=False), tmp_path, progress=False)
+    assert len(list(tmp_path.glob("*.npz"))) == 2 and len(lock) == 1000
+
+
+def test_collect_many_in_workers_equals_serial(tmp_path):
+    cfg = data.DataConfig(n_envs=2, seed=0, rnd=TINY, workers=2)
+    jobs = [(envs.get_context("train"), 2000, None), (envs.get_context("top_left"), 2000, None),
+            (envs.get_context("train"), 2000, "random")]
+    torch.set_num_threads(1)
+    serial = data.collect_many(jobs, dataclasses.replace(cfg, workers=1), tmp_path / "a", progress=False)
+    parallel = data.collect_many(jobs, cfg, tmp_path / "b", progress=False)
+    for s, p in zip(serial, parallel):
+        for k in data.SCHEMA:
+            np.testing.assert_array_equal(getattr(s, k), getattr(p, k))
+        assert p.timing["torch_threads"] == 1
+    assert serial[2].meta["agent"] == "random" and serial[1].meta["context"] == "top_left"

@@ -47,7 +47,11 @@ def test_every_stage_lists_the_modules_its_notebook_uses():
     assert stages, "dvc.yaml has no stages"
     for name, stage in stages.items():
         stage = stage.get("do", stage)
-        notebook = next(d for d in stage["deps"] if d.startswith("notebooks/"))
-        needed = {f"cfb_lib/{m}.py" for m in closure(ROOT / notebook)}
+        if name == "check":  # runs a module, not a notebook
+            entry = "cfb_lib/check.py"
+            assert entry in stage["deps"]
+        else:
+            entry = next(d for d in stage["deps"] if d.startswith("notebooks/"))
+        needed = {f"cfb_lib/{m}.py" for m in closure(ROOT / entry)}
         missing = sorted(needed - set(stage["deps"]))
-        assert not missing, f"stage {name!r}: dvc.yaml deps miss {missing} (imported by {notebook})"
+        assert not missing, f"stage {name!r}: dvc.yaml deps miss {missing} (imported by {entry})"

@@ -317,3 +317,34 @@ def test_bf16_update_runs():
     losses = agent.update(data["observation"], data["action"], data["next_observation"],
                           torch.Generator().manual_seed(0))
     assert losses.shape == (3,) and losses.dtype == torch.float32 and torch.isfinite(losses).all()
+
+
+def test_other_data_gets_a_new_run_folder_and_is_never_resumed(tmp_path):
+    """Issue 10.1: a run folder is keyed on the data's content, and a checkpoint for other data is refused."""
+    from cfb_lib import common
+
+    cfg = tiny_cfg(num_steps=20)
+    data, other = toy_data(seed=0), toy_data(seed=1)
+    run_a = common.run_dir(tmp_path, "fb_seed3", fb.to_dict(cfg), fb.data_fingerprint(data))
+    run_b = common.run_dir(tmp_path, "fb_seed3", fb.to_dict(cfg), fb.data_fingerprint(other))
+    assert run_a != run_b  # other data: a new folder, the old one is left alone
+    assert fb.data_fingerprint(toy_data(seed=0)) == fb.data_fingerprint(data)  # same content, same folder
+    a = fb.train(cfg, data, run_a, progress=False)
+    b = fb.train(cfg, other, run_b, progress=False)
+    assert not all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
+    assert _agent_state(run_a)["data"] == fb.data_fingerprint(data)
+    with pytest.raises(ValueError, match="trained on other data"):  # the same folder with other data
+        fb.train(cfg, other, run_a, progress=False)
+
+
+def test_identical_runs_write_byte_identical_files(tmp_path):
+    """Issue 10.9: checkpoints and model files do not depend on the file name or a random id."""
+    cfg = tiny_cfg(num_steps=20)
+    fb.train(cfg, toy_data(), tmp_path / "a", progress=False)
+    fb.train(cfg, toy_data(), tmp_path / "b", progress=False)
+    for name in ("checkpoint.pt", "model.pt"):
+        assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes(), name
+    model = fb.load_model(tmp_path / "a" / "model.pt")
+    fb.save_model(model, tmp_path / "seed0.pt")
+    fb.save_model(model, tmp_path / "copy" / "other_name.pt")
+    assert (tmp_path / "seed0.pt").read_bytes() == (tmp_path / "copy" / "other_name.pt").read_bytes()

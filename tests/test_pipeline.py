@@ -31,10 +31,16 @@ def stage_command(stage: dict) -> list[str]:
     return shlex.split(cmd if isinstance(cmd, str) else cmd[-1])
 
 
+def notebook_stages() -> dict[str, dict]:
+    """The stages that execute a notebook (all but `check`)."""
+    return {k: v for k, v in stages().items() if "cfb_lib.run_notebook" in stage_command(v)}
+
+
 def test_every_stage_section_is_a_notebook_parameter_and_tracked():
     import jupytext
 
-    for name, stage in stages().items():
+    assert set(stages()) - set(notebook_stages()) == {"check"}
+    for name, stage in notebook_stages().items():
         argv = stage_command(stage)
         nb_path = argv[argv.index("cfb_lib.run_notebook") + 1]
         secs = argv[argv.index("--sections") + 1:]
@@ -87,11 +93,14 @@ def smoke_repo(tmp_path_factory):
         if src.is_file():
             (dst / f).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(src, dst / f)
-    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}",
-           "DVC_NO_ANALYTICS": "1", "MUJOCO_GL": "disable", "PYTHONPATH": str(dst)}
+    # as a user runs the README's commands: `.venv/bin/dvc repro` in a clone whose .venv `make setup` made,
+    # with no activated environment (PATH has no venv; the copy's cfb_lib comes first for the kernels)
+    (dst / ".venv").symlink_to(Path(sys.executable).parent.parent)
+    env = {k: v for k, v in os.environ.items() if k not in ("VIRTUAL_ENV", "CFB_PYTHON")}
+    env.update({"PATH": "/usr/bin:/bin", "DVC_NO_ANALYTICS": "1", "MUJOCO_GL": "disable", "PYTHONPATH": str(dst)})
     subprocess.run(["git", "init", "-q"], cwd=dst, check=True)
-    subprocess.run([sys.executable, "-m", "cfb_lib.config", "smoke"], cwd=dst, check=True, env=env)
-    proc = subprocess.run(["dvc", "repro"], cwd=dst, env=env, capture_output=True, text=True, timeout=1500)
+    subprocess.run([".venv/bin/python", "-m", "cfb_lib.config", "smoke"], cwd=dst, check=True, env=env)
+    proc = subprocess.run([".venv/bin/dvc", "repro"], cwd=dst, env=env, capture_output=True, text=True, timeout=1500)
     if proc.returncode:
         pytest.fail(f"dvc repro (smoke) failed:\n{proc.stdout[-4000:]}\n{proc.stderr[-4000:]}")
     return dst, before
@@ -101,7 +110,7 @@ def smoke_repo(tmp_path_factory):
 def test_smoke_pipeline_executes_every_notebook(smoke_repo):
     smoke_repo, before = smoke_repo
     seeds = config.load_params(smoke_repo / "params.yaml")["seeds"]
-    for name, stage in stages().items():
+    for name, stage in notebook_stages().items():
         argv = stage_command(stage)
         out = argv[argv.index("cfb_lib.run_notebook") + 2]
         for item in seeds if "${item}" in out else [None]:  # foreach stages: one notebook per seed

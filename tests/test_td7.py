@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 
 import numpy as np
 import pytest
@@ -268,3 +269,30 @@ def test_config_errors_name_the_key(tmp_path):
         td7.TD7Config(batch_size=0)
     with pytest.raises(ValueError, match="unknown key"):
         td7.train(tiny_cfg(), {**random_data(), "rewards": np.zeros(200)}, tmp_path, progress=False)
+
+
+def test_other_data_gets_a_new_run_folder_and_is_never_resumed(tmp_path):
+    """Issue 10.1: TD7 runs are keyed on the labelled data's content; no folder has to be deleted by hand."""
+    from cfb_lib import common
+
+    cfg = tiny_cfg(num_steps=10)
+    data = random_data()
+    relabelled = {**data, "reward": data["reward"] + 1.0}  # same transitions, another task's rewards
+    dirs = [common.run_dir(tmp_path, "td7", dataclasses.asdict(cfg), td7.data_fingerprint(d))
+            for d in (data, relabelled)]
+    assert dirs[0] != dirs[1]
+    td7.train(cfg, data, dirs[0], progress=False)
+    assert td7.train(cfg, relabelled, dirs[1], progress=False).step == 10  # trained afresh, old run untouched
+    assert td7.load_checkpoint(dirs[0] / "checkpoint.pt")["data"]["sha"] == td7.data_fingerprint(data)
+    with pytest.raises(ValueError, match="trained on other data"):
+        td7.train(cfg, relabelled, dirs[0], progress=False)
+
+
+def test_identical_runs_write_byte_identical_files(tmp_path):
+    """Issue 10.9: the same training gives the same checkpoint and agent bytes, whatever the file name."""
+    cfg = tiny_cfg(num_steps=10)
+    agents = [td7.train(cfg, random_data(), tmp_path / d, progress=False) for d in ("a", "b")]
+    assert (tmp_path / "a" / "checkpoint.pt").read_bytes() == (tmp_path / "b" / "checkpoint.pt").read_bytes()
+    td7.save_agent(agents[0], tmp_path / "x.pt")
+    td7.save_agent(agents[1], tmp_path / "other_name.pt")
+    assert (tmp_path / "x.pt").read_bytes() == (tmp_path / "other_name.pt").read_bytes()

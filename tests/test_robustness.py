@@ -1,0 +1,370 @@
+"""Issue 10, "nothing silently wrong": unsafe or inconsistent parameters fail early and clearly, outputs survive
+a failed check, the documented commands work without an activated environment, and leftovers are cleaned.
+
+(Items 1 and 9, data fingerprints and byte-identical files, are tested in test_fb, test_td7 and
+test_classifiers.)
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+
+from cfb_lib import cfb, check, common, config, envs, run_notebook
+
+ROOT = Path(__file__).resolve().parents[1]
+VENV = Path(sys.executable).parent.parent  # the environment running the tests (ROOT/.venv under `make test`)
+
+
+def params() -> dict:
+    return config.load_params(ROOT / "params.yaml")
+
+
+def check_error(p: dict) -> str:
+    with pytest.raises(config.ConfigError) as e:
+        check.check_params(p, ROOT)
+    return str(e.value)
+
+
+def copy_repo(dst: Path) -> Path:
+    """The repository's tracked and untracked-not-ignored files in `dst`, a fresh git repository, with a
+    link to the test environment as `.venv` (what `make setup` creates in a clone)."""
+    files = subprocess.run(["git", "ls-files", "--cached", "--others", "--exclude-standard", "-z"], cwd=ROOT,
+                           capture_output=True, text=True, check=True).stdout.split("\0")
+    for f in filter(None, files):
+        if (ROOT / f).is_file():
+            (dst / f).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(ROOT / f, dst / f)
+    (dst / ".venv").symlink_to(VENV)
+    subprocess.run(["git", "init", "-q"], cwd=dst, check=True)
+    return dst
+
+
+def user_env() -> dict:
+    """A user's shell without an activated environment: PATH has no venv, nothing points into it."""
+    env = {k: v for k, v in os.environ.items() if k not in ("VIRTUAL_ENV", "PYTHONPATH", "CFB_PYTHON")}
+    return {**env, "PATH": "/usr/bin:/bin", "DVC_NO_ANALYTICS": "1", "MUJOCO_GL": "disable"}
+
+
+# --------------------------------------------------------------------------------- 2. context names
+
+
+@pytest.mark.parametrize("name", ["../../../x", "a/b", "Top", "1st", "top left", "", "x" * 41])
+def test_unsafe_context_names_are_refused(name):
+    with pytest.raises(ValueError, match="is not allowed"):
+        envs.context_from_dict(name, {"task": "reach_top_left", "obstacles": []})
+
+
+def test_context_names_colliding_with_derived_file_names_are_refused():
+    p = params()
+    p["contexts"]["top_left_inference"] = copy.deepcopy(p["contexts"]["top_left"])
+    with pytest.raises(ValueError, match="'_inference' would collide"):
+        envs.load_contexts(p)
+    assert "would collide" in check_error(p)
+    envs.Context("my_context_2", task="reach_top_left")  # a plain identifier is fine
+
+
+# ----------------------------------------------------------------------------------------- 3. seeds
+
+
+@pytest.mark.parametrize("seeds, message", [([0, 0], "seed 0 is listed twice"), ([], "non-empty list"),
+                                            (None, "non-empty list"), ([0, -1], "must be >= 0"),
+                                            ([0, "1"], r"seeds\[1\]: expected an integer")])
+def test_duplicate_or_missing_seeds_are_refused(seeds, message):
+    with pytest.raises(config.ConfigError, match=message):
+        config.parse_seeds(seeds)
+    p = params()
+    p["seeds"] = seeds
+    assert check_error(p)
+    assert config.parse_seeds([2, 0, 1]) == [2, 0, 1]
+
+
+def test_the_notebooks_that_pool_seeds_parse_them():
+    for nb in ("04_cfb_evaluation.py", "06_results.py"):
+        text = (ROOT / "notebooks" / nb).read_text()
+        assert 'config.parse_seeds(P["seeds"])' in text and 'in P["seeds"]' not in text, nb
+
+
+# ----------------------------------------------------------------------------- 4. ExORL as a DVC dep
+
+
+def test_exorl_folder_is_a_dependency_of_the_data_stage():
+    data_stage = yaml.safe_load((ROOT / "dvc.yaml").read_text())["stages"]["data"]
+    assert check.EXORL_DIR in data_stage["deps"]
+    assert (ROOT / check.EXORL_DIR / "README.md").is_file()  # the dependency exists in every clone
+    ignored = subprocess.run(["git", "check-ignore", "-q", f"{check.EXORL_DIR}/README.md"], cwd=ROOT)
+    assert ignored.returncode == 1, "data/exorl/README.md must be tracked"
+    p = params()
+    p["data"]["exorl_dir"] = "data/exorl/buffer"
+    check.check_params(p, ROOT)
+    for outside in ("/tmp/exorl", "data/exorl/../elsewhere", "exorl"):
+        p["data"]["exorl_dir"] = outside
+        assert "is not inside data/exorl/" in check_error(p)
+
+
+# ------------------------------------------------------------------------ 5. validate before any stage
+
+
+def test_every_section_is_validated():
+    check.check_params(params(), ROOT)
+    for prof in sorted((ROOT / "profiles").glob("*.yaml")):
+        check.check_params(config.merge(params(), config.load_yaml(prof)), ROOT)
+    cases = [
+        (("data", "train_step"), 3, "unknown key data.train_step"),
+        (("fb", "lr"), "fast", "fb.lr: expected a number"),
+        (("td7", "num_steps"), -1, "td7"),
+        (("classifiers", "hiden"), 3, "unknown key classifiers.hiden"),
+        (("evaluation", "rollouts"), "ten", "evaluation.rollouts"),
+        (("runtime", "threads"), -2, "runtime"),
+        (("env", "reward"), "quadratic", "env"),
+        (("train_tasks",), ["reach_top_left", "reach_middle"], "unknown task 'reach_middle'"),
+        (("surprise",), {}, "unknown section 'surprise'"),
+    ]
+    for keys, value, message in cases:
+        p = params()
+        d = p
+        for k in keys[:-1]:
+            d = d[k]
+        d[keys[-1]] = value
+        assert message in check_error(p), (keys, check_error(p))
+    p = params()
+    del p["td7"]
+    assert "no section 'td7'" in check_error(p)
+
+
+def test_check_stage_comes_first_and_keeps_dvc_status_clean():
+    stages = yaml.safe_load((ROOT / "dvc.yaml").read_text())["stages"]
+    chk = stages["check"]
+    assert "always_changed" not in chk
+    assert chk["params"] == [{"params.yaml": None}]  # the whole file, unknown sections included
+    out = next(iter(chk["outs"][0]))
+    assert (ROOT / out).read_text() == check.OK_TEXT  # a fixed line: valid changes re-run nothing downstream
+    for name, stage in stages.items():
+        if name != "check":
+            assert out in stage.get("do", stage)["deps"], f"stage {name} does not depend on the check stage"
+
+
+@pytest.mark.slow
+def test_documented_commands_work_without_an_activated_environment_and_a_typo_keeps_outputs(tmp_path):
+    """Issue 10.5 and 10.6, as a user runs them: `.venv/bin/dvc repro <stage>` with a PATH that has no venv."""
+    repo = copy_repo(tmp_path)
+    env = user_env()
+    dvc = [str(repo / ".venv" / "bin" / "dvc")]
+    proc = subprocess.run(dvc + ["repro", "check"], cwd=repo, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert (repo / "reports/params_check.txt").read_text() == check.OK_TEXT
+    # a typo: dvc repro stops at the check stage, naming the key; no later stage's outputs are removed
+    p = config.load_params(repo / "params.yaml")
+    p["data"]["train_step"] = p["data"].pop("train_steps")
+    (repo / "params.yaml").write_text(yaml.safe_dump(p, sort_keys=False))
+    kept = {f: (repo / f).read_bytes() for f in ("metrics/data.json", "figures/fig2_contexts.png",
+                                                 "metrics/fb_seed0.json", "results/table1.md")}
+    proc = subprocess.run(dvc + ["repro"], cwd=repo, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode != 0
+    assert "unknown key data.train_step" in proc.stdout + proc.stderr
+    assert "check" in proc.stdout + proc.stderr and "Running stage 'data'" not in proc.stdout
+    assert {f: (repo / f).read_bytes() for f in kept} == kept
+    # make repro STAGE=... is the Makefile's form of the same command
+    assert "repro:" in (ROOT / "Makefile").read_text()
+
+
+def test_stage_commands_do_not_use_the_python_on_path():
+    for name, stage in yaml.safe_load((ROOT / "dvc.yaml").read_text())["stages"].items():
+        cmd = stage.get("do", stage)["cmd"]
+        assert cmd.startswith("sh tools/python -m cfb_lib."), (name, cmd)
+    env = user_env()
+    out = subprocess.run(["sh", "tools/python", "-c", "import sys, torch; print(sys.prefix)"], cwd=ROOT, env=env,
+                         capture_output=True, text=True, check=True).stdout.strip()
+    assert Path(out).resolve() == (ROOT / ".venv").resolve()
+
+
+# ------------------------------------------------------------------------------------ 7. clear errors
+
+
+NOTEBOOK = """# %% tags=["parameters"]
+x = 1
+
+# %%
+print("x is", x)
+assert x == 1, "x must be 1"
+"""
+
+
+@pytest.fixture
+def tiny_notebook(tmp_path, monkeypatch):
+    """A two-cell jupytext notebook in a scratch 'repository' (the working directory)."""
+    repo = tmp_path / "repo"
+    repo.mkdir()
+    (repo / "nb.py").write_text(NOTEBOOK)
+    (repo / "params.yaml").write_text("seeds: [0]\n")
+    monkeypatch.chdir(repo)
+    return repo
+
+
+def run_main(*argv) -> str:
+    with pytest.raises(SystemExit) as e:
+        run_notebook.main(list(argv))
+    return str(e.value.code)
+
+
+@pytest.mark.slow
+def test_run_notebook_writes_outside_the_repository_and_reports_real_errors(tiny_notebook, tmp_path):
+    out = tmp_path / "elsewhere" / "out.ipynb"
+    run_notebook.main(["nb.py", str(out)])
+    text = out.read_text()
+    assert "x is 1" in text and str(tiny_notebook) not in text
+    # a failing cell: one message naming the error, the executed notebook kept, nothing hides it
+    msg = run_main("nb.py", str(out), "-p", "x", "2")
+    assert "failed in cell" in msg and "AssertionError: x must be 1" in msg and str(out) in msg
+    assert "x must be 1" in out.read_text()
+    assert "not found" in run_main("missing.py", str(out))
+    msg = run_main("nb.py", str(out), "--kernel", "no_such_kernel")
+    assert "Jupyter kernel 'no_such_kernel' is not installed" in msg and "make setup" in msg
+
+
+def test_unknown_ablation_context_is_a_config_error():
+    contexts = envs.load_contexts(params())
+    assert cfb.ablation_context(contexts, "top_left").name == "top_left"
+    for name in ("nope", "train"):
+        with pytest.raises(config.ConfigError, match=f"cfb.ablation_context: '{name}' is not a test context"):
+            cfb.ablation_context(contexts, name)
+    p = params()
+    p["cfb"]["ablation_context"] = "nope"
+    assert "is not a test context" in check_error(p)
+    text = (ROOT / "notebooks/04_cfb_evaluation.py").read_text()
+    assert "cfb_lib.ablation_context(CONTEXTS, CFB.ablation_context)" in text
+
+
+def test_obstacle_that_seals_the_target_room_says_the_target_cannot_be_reached():
+    seal = [{"center": [0.0, 0.24], "half_size": [0.02, 0.06]}, {"center": [0.24, 0.0], "half_size": [0.06, 0.02]}]
+    with pytest.raises(ValueError, match="target of reach_top_right at .* cannot be reached"):
+        envs.context_from_dict("sealed", {"task": "reach_top_right", "obstacles": seal})
+    envs.context_from_dict("detour", {"task": "reach_top_right", "obstacles": seal[:1]})  # one doorway: fine
+    cover = [{"center": [0.15, 0.15], "half_size": [0.03, 0.03]}]
+    with pytest.raises(ValueError, match="cannot be reached"):
+        envs.context_from_dict("covered", {"task": "reach_top_right", "obstacles": cover})
+
+
+def test_empty_or_incomplete_contexts_section_says_so():
+    for spec, message in (({}, "needs a `train` context and at least one test context"),
+                          ({"train": {"task": None, "obstacles": []}}, "at least one test context"),
+                          ({"train": {}, "x": {"obstacles": []}}, "a test context needs a task")):
+        with pytest.raises(ValueError, match=message):
+            envs.load_contexts({"contexts": spec})
+    with pytest.raises(ValueError, match="no `contexts` section"):
+        envs.load_contexts({"env": {}})
+
+
+def test_duplicate_yaml_keys_fail_also_in_a_notebook_run_by_hand(tmp_path, monkeypatch):
+    text = (ROOT / "params.yaml").read_text().replace("  seed: 0\n", "  seed: 0\n  seed: 1\n", 1)
+    assert text.count("  seed: 1\n") == 1
+    (tmp_path / "params.yaml").write_text(text)
+    with pytest.raises(config.ConfigError, match="duplicate key 'seed' at line"):
+        config.load_params(tmp_path / "params.yaml")
+    monkeypatch.chdir(tmp_path)  # a notebook run by hand reads params.yaml through config.fill
+    with pytest.raises(config.ConfigError, match="duplicate key 'seed'"):
+        config.fill(data=None)
+    shutil.copy(ROOT / "params.yaml", tmp_path / "params.yaml")
+    (tmp_path / "profile.yaml").write_text("fb: {lr: 0.1}\nfb: {lr: 0.2}\n")
+    with pytest.raises(config.ConfigError, match="duplicate key 'fb'"):
+        config.apply_profile(tmp_path / "profile.yaml", tmp_path / "params.yaml")
+
+
+# ------------------------------------------------------------------------------- 8. Makefile stamp
+
+
+def test_make_reinstalls_when_the_lock_content_changes_not_on_dates(tmp_path):
+    if not shutil.which("make"):
+        pytest.skip("make is not installed")
+    for f in ("Makefile", "environment.lock", "pyproject.toml"):
+        shutil.copy2(ROOT / f, tmp_path / f)
+    make = ["make", "-s", f"PYTHON={sys.executable}"]
+
+    def up_to_date() -> bool:
+        return subprocess.run(make + ["-q", "setup"], cwd=tmp_path).returncode == 0
+
+    dry = subprocess.run(make + ["-n", "setup"], cwd=tmp_path, capture_output=True, text=True, check=True).stdout
+    assert "pip install -q -r environment.lock" in dry
+    stamp_cmd = next(line for line in dry.splitlines() if line.startswith("echo ") and ".installed-" in line)
+    (tmp_path / ".venv").mkdir()
+    subprocess.run(stamp_cmd, shell=True, cwd=tmp_path, check=True)  # as if the install had just finished
+    assert up_to_date()
+    lock = tmp_path / "environment.lock"
+    original = lock.read_text()
+    lock.write_text(original.replace("torch==", "torch>=", 1))
+    os.utime(lock, (946684800, 946684800))  # edited, but dated 2000: older than the stamp
+    assert not up_to_date(), "a changed environment.lock must reinstall, whatever its date"
+    lock.write_text(original)  # same content, new date: nothing to do
+    assert up_to_date()
+
+
+# ------------------------------------------------------------------ 10. leftovers of killed runs
+
+
+def test_leftovers_of_a_killed_run_are_ignored_and_cleaned(tmp_path):
+    for name in ("reports/.01_data.src.k3j_x1.ipynb", "reports/.01_data.running.ipynb", "figures/.x.png.ab12.tmp"):
+        ignored = subprocess.run(["git", "check-ignore", "-q", name], cwd=ROOT)
+        assert ignored.returncode == 0, f"{name} is not ignored by git"
+    out = tmp_path / "reports" / "01_data.ipynb"
+    out.parent.mkdir()
+    stale = [out.parent / ".01_data.src.k3j_x1.ipynb", out.parent / ".01_data.running.ipynb"]
+    keep = [out.parent / ".02_fb_seed0.running.ipynb", out.parent / "01_data.ipynb"]
+    for p in stale + keep:
+        p.write_text("{}")
+    assert sorted(run_notebook.clean_stale(out)) == sorted(stale)
+    assert not any(p.exists() for p in stale) and all(p.exists() for p in keep)
+    assert "clean_stale(out)" in Path(run_notebook.__file__).read_text()  # called by every run
+
+
+# ------------------------------------------------------------------------------ 11. data/README.md
+
+
+def test_data_readme_is_tracked_and_names_every_folder_and_stage():
+    import re
+
+    readme = ROOT / "data" / "README.md"
+    assert readme.is_file()
+    assert subprocess.run(["git", "check-ignore", "-q", "data/README.md"], cwd=ROOT).returncode == 1
+    text = readme.read_text()
+    sources = "".join(p.read_text() for p in [*(ROOT / "notebooks").glob("*.py"), ROOT / "dvc.yaml"])
+    folders = set()
+    for first, second in re.findall(r"\bdata/([a-z]+)\b(?:/([a-z0-9]+)\b)?", sources):
+        folders.add(f"{first}/{second}/" if first == "models" and second else f"{first}/")
+    assert {"datasets/", "cache/", "checkpoints/", "models/fb/", "models/clf/", "models/td7/"} <= folders
+    for folder in folders:
+        assert f"`{folder}`" in text, f"data/README.md does not describe data/{folder}"
+    for stage in ("`data`", "`fb@<seed>`", "`classifiers@<seed>`", "`td7@<seed>`"):
+        assert stage in text
+
+
+# ------------------------------------------------------------------------------- 9. common helpers
+
+
+def test_save_checkpoint_is_byte_identical_whatever_the_file_name(tmp_path):
+    state = {"w": torch.arange(6.0).reshape(2, 3), "step": 3, "curve": [{"step": 1, "loss": 0.5}]}
+    common.save_checkpoint(tmp_path / "a.pt", state)
+    common.save_checkpoint(tmp_path / "sub" / "a_much_longer_name.pt", state)
+    assert (tmp_path / "a.pt").read_bytes() == (tmp_path / "sub" / "a_much_longer_name.pt").read_bytes()
+    assert torch.equal(common.load_checkpoint(tmp_path / "a.pt")["w"], state["w"])
+
+
+def test_data_fingerprint_follows_content():
+    import numpy as np
+
+    a = {"observation": np.zeros((3, 4), np.float32), "action": np.ones((3, 2), np.float32)}
+    b = {"action": np.ones((3, 2), np.float32), "observation": np.zeros((3, 4), np.float32)}
+    assert common.data_fingerprint(a) == common.data_fingerprint(b)  # key order does not matter
+    c = {**a, "action": a["action"].copy()}
+    c["action"][2, 1] = 0.5
+    assert common.data_fingerprint(c) != common.data_fingerprint(a)
+    assert common.data_fingerprint({"x": np.zeros(4, np.float32)}) != common.data_fingerprint({"x": np.zeros(4)})
+    for nb in ("02_fb_pretraining.py", "05_td7_oracle.py"):  # the notebooks key their runs on it
+        assert "data_fingerprint(" in (ROOT / "notebooks" / nb).read_text(), nb
