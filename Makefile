@@ -1,6 +1,7 @@
 # make reproduce : create .venv from environment.lock, install cfb_lib, register the `cfb` kernel, dvc repro
 # make test      : the same set-up, then the test suite (unit tests, notebooks and the smoke pipeline)
 # make repro STAGE=fb@0 : the same set-up, then dvc repro of one stage (and what it needs)
+# make sweep     : the same set-up, then the out-of-date stages side by side on Ray (RAY_ADDRESS joins a cluster)
 # make profile PROFILE=smoke|paper : write params.yaml for a profile (`git checkout params.yaml` = default)
 PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV := .venv
@@ -12,7 +13,7 @@ export PATH := $(CURDIR)/$(VENV)/bin:$(PATH)
 export DVC_NO_ANALYTICS := 1
 export MUJOCO_GL := disable
 
-.PHONY: setup test reproduce repro profile clean-venv
+.PHONY: setup test reproduce repro sweep profile clean-venv
 
 $(STAMP):
 	$(PYTHON) -c 'import sys; assert sys.version_info[:2] == (3, 11), "Python 3.11 is required"'
@@ -33,6 +34,9 @@ reproduce: setup
 
 repro: setup
 	$(VENV)/bin/dvc repro $(STAGE)
+
+sweep: setup
+	$(VENV)/bin/python -m cfb_lib.sweep
 
 profile: setup
 	$(VENV)/bin/python -m cfb_lib.config $(PROFILE)

@@ -18,6 +18,7 @@ stages:
       - cfb_lib/envs.py
       - cfb_lib/evaluation.py
       - cfb_lib/fb.py
+      - cfb_lib/planner.py
       - cfb_lib/rnd.py
       - cfb_lib/td7.py
     params:
@@ -75,6 +76,7 @@ stages:
         - cfb_lib/envs.py
         - cfb_lib/evaluation.py
         - cfb_lib/fb.py
+        - cfb_lib/planner.py
         - cfb_lib/plots.py
         - cfb_lib/rnd.py
         - data/datasets/train.npz
@@ -110,12 +112,15 @@ stages:
         - notebooks/03_classifiers.py
         - reports/params_check.txt
         - cfb_lib/__init__.py
+        - cfb_lib/cfb.py
         - cfb_lib/classifiers.py
         - cfb_lib/common.py
         - cfb_lib/config.py
         - cfb_lib/data.py
         - cfb_lib/envs.py
         - cfb_lib/evaluation.py
+        - cfb_lib/fb.py
+        - cfb_lib/planner.py
         - cfb_lib/plots.py
         - cfb_lib/rnd.py
         - data/datasets
@@ -153,6 +158,7 @@ stages:
       - cfb_lib/envs.py
       - cfb_lib/evaluation.py
       - cfb_lib/fb.py
+      - cfb_lib/planner.py
       - cfb_lib/plots.py
       - cfb_lib/rnd.py
       - data/datasets
@@ -193,6 +199,7 @@ stages:
         - cfb_lib/data.py
         - cfb_lib/envs.py
         - cfb_lib/evaluation.py
+        - cfb_lib/planner.py
         - cfb_lib/plots.py
         - cfb_lib/rnd.py
         - cfb_lib/td7.py
@@ -218,6 +225,8 @@ stages:
             cache: false
       metrics:
         - metrics/td7/seed${item}.json:
+            cache: false
+        - metrics/td7_seconds_seed${item}.json:
             cache: false
       plots:
         - metrics/td7/seed${item}_curves.csv:

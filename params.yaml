@@ -78,7 +78,14 @@ fb:                      # Forward-Backward (paper: Table 3 = profiles/paper.yam
     b_hidden_layers: 3
     actor_hidden_dim: 256
     actor_hidden_layers: 2
+    b_input: state       # state (the paper) | position (B sees x, y only)
   lr: 0.0001
+  lr_f: null             # per-network learning rates (null: lr)
+  lr_b: null
+  lr_actor: null
+  grad_clamp: null       # clamp each gradient element to +-grad_clamp (null: off)
+  init: default          # default (PyTorch) | orthogonal (orthogonal weights, zero biases)
+  target_heads: min      # FB target over the two F heads: min (the paper) | mean
   batch_size: 256
   discount: 0.99
   tau: 0.01

@@ -142,14 +142,34 @@ def inference_labels(train: "Dataset", k: int, seed: int) -> "Dataset":
     return data.subsample(train, min(k, len(train)), seed=seed)
 
 
-def task_policy(model, labels: "Dataset", task: str, env_cfg, classifier=None, delta_r_scale: float = 1.0):
-    """π_z for `task`: z inferred from `labels` with the task reward (FB) or reward + Δr (CFB, with a classifier)."""
-    from cfb_lib import fb
-
+def task_z(model, labels: "Dataset", task: str, env_cfg, classifier=None, delta_r_scale: float = 1.0):
+    """z for `task` [d]: inferred from `labels` with the task reward (FB) or reward + Δr (CFB, with a classifier)."""
     z, _ = infer_task(model, labels.next_observation, labels.rewards(task, env_cfg.reward, env_cfg.dense_margin),
                       classifier=classifier, obs=labels.observation, actions=labels.action,
                       delta_r_scale=delta_r_scale)
-    return fb.make_policy(model, z)
+    return z
+
+
+def train_context_eval(model, labels: "Dataset", env_cfg, episodes: int, seed: int, discount: float) -> dict:
+    """The learning-curve evaluation of an FB model in the train context, per task: the mean return over
+    `episodes` rollouts (z from `labels`, Eq. 3) and the value-map Spearman ρ (`evaluation.value_map_correlation`)."""
+    from cfb_lib import envs, evaluation, fb
+
+    zs = {t: task_z(model, labels, t, env_cfg) for t in envs.TASKS}
+    rets = evaluation.evaluate_tasks(lambda t: fb.make_policy(model, zs[t]), "train", envs.TASKS, episodes, seed,
+                                     env_cfg)
+    out = {f"return_{t}": float(np.mean(r)) for t, r in rets.items()}
+    for t in envs.TASKS:
+        out[f"corr_{t}"] = evaluation.value_map_correlation(lambda o: model.value(o, zs[t]).cpu().numpy(), "train",
+                                                            t, discount=discount)
+    return out
+
+
+def task_policy(model, labels: "Dataset", task: str, env_cfg, classifier=None, delta_r_scale: float = 1.0):
+    """π_z for `task`, z from `task_z`."""
+    from cfb_lib import fb
+
+    return fb.make_policy(model, task_z(model, labels, task, env_cfg, classifier, delta_r_scale))
 
 
 class DynamicsOracle:
@@ -187,3 +207,33 @@ class DynamicsOracle:
     def delta_r(self, obs: Any, actions: Any, next_obs: Any) -> torch.Tensor:
         """Δr [n]: -penalty where the transition is not what this context's physics does, else 0."""
         return torch.as_tensor(-self.penalty * self.changed(obs, actions, next_obs), dtype=torch.float32)
+
+
+def delta_r_check(delta_r: np.ndarray, impossible: np.ndarray, decile: float = 0.1) -> dict:
+    """Do the classifiers find the changed transitions? Compares Δr [n] with the truth `impossible` [n] (bool).
+
+    share_lowest_decile: the share of the impossible transitions whose Δr lies in the lowest `decile` of all
+    n (chance = decile); auc: the probability that an impossible transition gets a lower Δr than a possible
+    one (ties count half; chance 0.5). NaN where there is no impossible or no possible transition.
+    """
+    from scipy.stats import rankdata
+
+    dr, bad = np.asarray(delta_r, dtype=np.float64).reshape(-1), np.asarray(impossible, dtype=bool).reshape(-1)
+    if dr.shape != bad.shape:
+        raise ValueError(f"delta_r {dr.shape} and impossible {bad.shape} must have the same length")
+    n_bad, n_ok = int(bad.sum()), int((~bad).sum())
+    out = {"n": int(dr.size), "n_impossible": n_bad, "chance_share": decile, "share_lowest_decile": float("nan"),
+           "auc": float("nan")}
+    if n_bad == 0:
+        return out
+    # membership of the lowest k = decile * n labels; labels tied at the boundary share the remaining places
+    k = decile * dr.size
+    q = np.sort(dr)[max(int(np.ceil(k)) - 1, 0)]
+    below, at = dr < q, dr == q
+    weight = below.astype(float) + at * max(k - below.sum(), 0.0) / at.sum()
+    out["share_lowest_decile"] = float(weight[bad].mean())
+    if n_ok:
+        ranks = rankdata(-dr)  # rank 1 = the largest Δr; an impossible transition should rank high (low Δr)
+        out["auc"] = float((ranks[bad].sum() - n_bad * (n_bad + 1) / 2) / (n_bad * n_ok))
+    return out
+

@@ -187,3 +187,24 @@ def setup_torch(cfg: RuntimeConfig) -> None:
     """Apply the runtime settings to torch."""
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
+
+
+def copy_worktree(src: str | os.PathLike, dst: str | os.PathLike, venv: str | os.PathLike | None = None) -> Path:
+    """Copy the tracked and untracked-not-ignored files of the git checkout `src` into `dst`, make it a fresh
+    git repository and link `venv` there as `.venv`: a clone as a user has it after `make setup` (tests and
+    benchmarks run the pipeline in such a copy, leaving the checkout's outputs alone)."""
+    import shutil
+    import subprocess
+
+    src, dst = Path(src), Path(dst)
+    files = subprocess.run(["git", "ls-files", "--cached", "--others", "--exclude-standard", "-z"], cwd=src,
+                           capture_output=True, text=True, check=True).stdout.split("\0")
+    for f in filter(None, files):
+        if (src / f).is_file():
+            (dst / f).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src / f, dst / f)
+    if venv is not None:
+        (dst / ".venv").symlink_to(Path(venv))
+    subprocess.run(["git", "init", "-q"], cwd=dst, check=True)
+    return dst
+

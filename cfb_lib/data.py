@@ -387,7 +387,7 @@ def collect_cached(context: envs.Context, steps: int, cfg: DataConfig, cache_dir
     if path.exists():
         try:
             ds = load_dataset(path)
-            ds.timing = common.read_json(timing_path) if timing_path.exists() else {}
+            ds.timing = {**(common.read_json(timing_path) if timing_path.exists() else {}), "from_cache": True}
             return ds
         except DatasetError as e:  # a corrupt cache entry is re-collected, never trusted
             print(f"ignoring cache entry: {e}")

@@ -173,3 +173,44 @@ def summarize(returns, reps: int = 50_000, seed: int = 0):
                      "n_runs": len(g), "n_seeds": g["seed"].nunique(),
                      "iqm_seed_mean": float(g.groupby("seed")["return"].apply(iqm).mean())})
     return pd.DataFrame(rows, columns=TABLE_COLUMNS)
+
+
+TOP_SPEED = 0.002
+"""the ball's top speed in metres per control step (terminal speed 0.1 m/s x 0.02 s)"""
+
+
+def true_values(context: str | envs.Context, task: str, cell: float = 0.02,
+                discount: float = 0.99) -> tuple[np.ndarray, np.ndarray]:
+    """(positions [m, 2], gamma^(steps to the target) [m]) on the reachable grid cells of `context`.
+
+    Steps are the planner's shortest free path length over the ball's top speed: a lower bound of the
+    time to the target, so these values are an optimistic but correctly ranked value map.
+    """
+    from cfb_lib import planner
+
+    ctx = envs.get_context(context)
+    xs, ys = envs.grid_centers(cell)
+    X, Y = np.meshgrid(xs, ys)
+    _, dist = planner.waypoint_field(ctx, task, cell=cell)
+    ok = envs.reachable_mask(ctx, cell) & np.isfinite(dist)
+    return np.stack([X[ok], Y[ok]], -1), discount ** (dist[ok] / TOP_SPEED)
+
+
+def value_map_correlation(value_fn: Callable[[np.ndarray], np.ndarray], context: str | envs.Context, task: str,
+                          cell: float = 0.02, discount: float = 0.99) -> float:
+    """Spearman correlation between a learnt value map and the true one (`true_values`) at zero velocity.
+
+    `value_fn(obs [m, 4]) -> [m]`. A graded diagnostic: it rises before any rollout reaches the target,
+    so a short run says whether the values point the right way round the walls (1: perfectly ranked).
+    """
+    from scipy.stats import spearmanr
+
+    xy, v = true_values(context, task, cell, discount)
+    obs = np.concatenate([xy, np.zeros_like(xy)], -1).astype(np.float32)  # [m, 4]
+    est = np.asarray(value_fn(obs), dtype=np.float64).reshape(-1)
+    if not np.isfinite(est).all():
+        raise ValueError("value_map_correlation: the value map holds NaN or inf")
+    if np.ptp(est) == 0:
+        return 0.0  # a constant map ranks nothing
+    return float(spearmanr(est, v).statistic)
+

@@ -83,10 +83,15 @@ class FBArch:
     """hidden width of the actor trunk (after its preprocessors)"""
     actor_hidden_layers: int = 2
     """hidden layers of the actor trunk"""
+    b_input: str = "state"
+    """what B sees: 'state' (the paper: position and velocity) or 'position' (x, y only, controllable_agent's maze goal space)"""
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
+            if f.name == "b_input":
+                _require(v in ("state", "position"), f.name, "must be 'state' or 'position'", v)
+                continue
             _require(isinstance(v, int) and not isinstance(v, bool) and v >= 1, f.name, "must be an integer >= 1", v)
 
 
@@ -97,7 +102,19 @@ class FBConfig:
     arch: FBArch = field(default_factory=FBArch)
     """network sizes"""
     lr: float = 1e-4
-    """Adam learning rate of F, B and the actor"""
+    """Adam learning rate of F, B and the actor (unless one of the three below is set)"""
+    lr_f: float | None = None
+    """learning rate of F (None: lr; metamotivo's maze config: 1e-4)"""
+    lr_b: float | None = None
+    """learning rate of B (None: lr; metamotivo's maze config: 1e-6)"""
+    lr_actor: float | None = None
+    """learning rate of the actor (None: lr; metamotivo's maze config: 1e-6)"""
+    grad_clamp: float | None = None
+    """clamp every gradient element of F, B and the actor to +-grad_clamp before Adam (None: off; zero-shot-rl: 1)"""
+    init: str = "default"
+    """weight init: 'default' (PyTorch's) or 'orthogonal' (orthogonal weights, zero biases, as controllable_agent)"""
+    target_heads: str = "min"
+    """FB target from the two target F heads: 'min' (the paper's) or 'mean' (metamotivo; the actor still uses min)"""
     batch_size: int = 512
     """transitions per update (the paper halves zero-shot-rl's 1024)"""
     discount: float = 0.99
@@ -133,7 +150,12 @@ class FBConfig:
         if isinstance(self.arch, dict):
             self.arch = from_dict(FBArch, self.arch, "arch")
         _require(isinstance(self.arch, FBArch), "arch", "must be an FBArch", self.arch)
-        _require(self.lr > 0 and math.isfinite(self.lr), "lr", "must be a positive number", self.lr)
+        for name in ("lr", "lr_f", "lr_b", "lr_actor", "grad_clamp"):
+            v = getattr(self, name)
+            if v is not None or name == "lr":
+                _require(v > 0 and math.isfinite(v), name, "must be a positive number", v)
+        _require(self.init in ("default", "orthogonal"), "init", "must be 'default' or 'orthogonal'", self.init)
+        _require(self.target_heads in ("min", "mean"), "target_heads", "must be 'min' or 'mean'", self.target_heads)
         _require(self.batch_size >= 2, "batch_size", "must be >= 2 (the FB loss uses off-diagonal pairs)", self.batch_size)
         _require(0.0 <= self.discount < 1.0, "discount", "must be in [0, 1)", self.discount)
         _require(0.0 < self.tau <= 1.0, "tau", "must be in (0, 1]", self.tau)
@@ -191,10 +213,11 @@ class BackwardMap(nn.Module):
 
     def __init__(self, arch: FBArch):
         super().__init__()
-        self.net = mlp(arch.obs_dim, arch.b_hidden_dim, arch.b_hidden_layers, arch.z_dim)
+        self.position_only = arch.b_input == "position"
+        self.net = mlp(2 if self.position_only else arch.obs_dim, arch.b_hidden_dim, arch.b_hidden_layers, arch.z_dim)
 
     def forward(self, obs: Tensor) -> Tensor:
-        return project_z(self.net(obs).float())  # [n, d]
+        return project_z(self.net(obs[..., :2] if self.position_only else obs).float())  # [n, d]
 
 
 class Actor(nn.Module):
@@ -210,6 +233,14 @@ class Actor(nn.Module):
     def forward(self, obs: Tensor, z: Tensor) -> Tensor:
         h = torch.cat([self.pre_s(obs), self.pre_sz(torch.cat([obs, z], -1))], -1)  # [n, 2P]
         return torch.tanh(self.trunk(h).float())  # [n, action_dim]
+
+
+def orthogonal_init(module: nn.Module) -> None:
+    """Orthogonal weights and zero biases for every Linear layer (controllable_agent's and metamotivo's init)."""
+    for m in module.modules():
+        if isinstance(m, nn.Linear):
+            nn.init.orthogonal_(m.weight)
+            nn.init.zeros_(m.bias)
 
 
 def project_z(z: Tensor) -> Tensor:
@@ -250,6 +281,16 @@ class FBModel(nn.Module):
     def infer_z_goal(self, goal_obs: Tensor) -> Tensor:
         """Goal-reaching task: z = B(goal) (already on the sphere); goal_obs [obs_dim] -> [d]."""
         return self.backward_map(self._tensor(goal_obs).reshape(1, -1))[0]
+
+    @torch.no_grad()
+    def value(self, obs: Tensor, z: Tensor) -> Tensor:
+        """Q_z at the policy's own action: min_k F_k(s, pi(s, z), z)^T z (the actor's objective); obs [n, obs_dim],
+        z [d] -> [n]."""
+        obs, z = self._tensor(obs), self._tensor(z)
+        if z.ndim == 1:
+            z = z.expand(obs.shape[0], -1)  # [n, d]
+        F_out = self.forward_map(obs, self.actor(obs, z), z)  # [2, n, d]
+        return (F_out * z).sum(-1).amin(0)  # [n]
 
     @torch.no_grad()
     def act(self, obs: Tensor, z: Tensor) -> Tensor:
@@ -359,13 +400,17 @@ class FBAgent:
         with torch.random.fork_rng(devices=[]):  # deterministic init, global RNG untouched
             torch.manual_seed(cfg.seed)
             self.model = FBModel(cfg.arch)
+            if cfg.init == "orthogonal":
+                orthogonal_init(self.model)
         self.model.to(self.device)
         self.target_forward = copy.deepcopy(self.model.forward_map).requires_grad_(False)
         self.target_backward = copy.deepcopy(self.model.backward_map).requires_grad_(False)
         fb_params = [*self.model.forward_map.parameters(), *self.model.backward_map.parameters()]
         fused = self.device.type in ("cpu", "cuda")
-        self.fb_opt = torch.optim.Adam(fb_params, lr=cfg.lr, fused=fused)
-        self.actor_opt = torch.optim.Adam(self.model.actor.parameters(), lr=cfg.lr, fused=fused)
+        self.fb_opt = torch.optim.Adam(
+            [{"params": list(self.model.forward_map.parameters()), "lr": cfg.lr_f or cfg.lr},
+             {"params": list(self.model.backward_map.parameters()), "lr": cfg.lr_b or cfg.lr}], lr=cfg.lr, fused=fused)
+        self.actor_opt = torch.optim.Adam(self.model.actor.parameters(), lr=cfg.lr_actor or cfg.lr, fused=fused)
         self._online = fb_params
         self._target = [*self.target_forward.parameters(), *self.target_backward.parameters()]
 
@@ -390,7 +435,8 @@ class FBAgent:
             with self._autocast():
                 target_F = self.target_forward(next_obs, next_action, z)  # [2, n, d]
                 target_B = self.target_backward(next_obs)  # [n, d]
-            target_M = (target_F @ target_B.T).amin(dim=0)  # [n, n]
+            target_Ms = target_F @ target_B.T  # [2, n, n]
+            target_M = target_Ms.amin(dim=0) if cfg.target_heads == "min" else target_Ms.mean(dim=0)  # [n, n]
 
         # FB update: measure loss + orthonormality, one Adam step on F and B. B(s') is computed once.
         with self._autocast():
@@ -401,6 +447,8 @@ class FBAgent:
         ortho = ortho_loss(B_next)
         self.fb_opt.zero_grad(set_to_none=True)
         (fb + cfg.ortho_coef * ortho).backward()
+        if cfg.grad_clamp is not None:
+            nn.utils.clip_grad_value_(self._online, cfg.grad_clamp)
         self.fb_opt.step()
 
         # Actor update with the just-updated F, frozen: gradients only flow through the action.
@@ -413,6 +461,8 @@ class FBAgent:
             loss_pi = actor_loss(F_pi, z)
             self.actor_opt.zero_grad(set_to_none=True)
             loss_pi.backward()
+            if cfg.grad_clamp is not None:
+                nn.utils.clip_grad_value_(list(pi.parameters()), cfg.grad_clamp)
             self.actor_opt.step()
         finally:
             F.requires_grad_(True)

@@ -201,7 +201,9 @@ metrics = {
     "inference_size": CFG.inference_size,
     "collection_seconds": {k: round(float(v), 1) for k, v in seconds.items()},
     "collection_seconds_total": round(float(sum(seconds.values())), 1),
-    "collection_wall_seconds": round(float(collection_wall), 1),
+    # wall time of this run's collections (two at a time with data.workers: 2); ~0 when all came from the cache
+    "collection_wall_seconds_this_run": round(float(collection_wall), 1),
+    "collections_from_cache": sum(bool(d.timing.get("from_cache")) for d in collected),
     "machine": {**data_lib.machine_info(), "workers": CFG.workers},  # of this process
     "collection_timing": {k: v.timing for k, v in datasets.items()},  # seconds, CPU, threads of each collection
     "coverage": {k: {m: round(float(x), 4) for m, x in row.items()} for k, row in cov.items()},

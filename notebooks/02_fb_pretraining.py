@@ -57,9 +57,9 @@ pd.Series(config.to_dict(CFG.arch)).to_frame("arch").T
 
 # %%
 def eval_fn(model, step):
-    rets = ev.evaluate_tasks(lambda t: cfb.task_policy(model, LABELS, t, ENV), "train", envs.TASKS,
-                             EVAL.curve_rollouts, EVAL.eval_seed + 1_000_000, ENV)
-    return {f"return_{t}": float(np.mean(r)) for t, r in rets.items()}
+    """Mean return per task, and the value-map diagnostic: Spearman ρ between V_z(s) = min_k F_k(s, π(s, z), z)·z
+    on the reachable grid (zero velocity) and the true γ^(steps to target) from the planner's path length."""
+    return cfb.train_context_eval(model, LABELS, ENV, EVAL.curve_rollouts, EVAL.eval_seed + 1_000_000, CFG.discount)
 
 
 # %% [markdown]
@@ -85,7 +85,8 @@ print(f"trained {CFG.num_steps:,} updates in {train_seconds / 60:.1f} min (this 
 # %%
 loss_cols = [c for c in curve.columns if c.endswith("_loss")]
 ret_cols = [c for c in curve.columns if c.startswith("return_")]
-fig, axes = plt.subplots(1, 2, figsize=(9, 3))
+corr_cols = [c for c in curve.columns if c.startswith("corr_")]
+fig, axes = plt.subplots(1, 3, figsize=(13.5, 3))
 for c in loss_cols:
     axes[0].plot(curve.step, curve[c], label=c)
 axes[0].set(xlabel="update", ylabel="loss", title=f"FB losses (seed {seed})")
@@ -96,6 +97,12 @@ for c in ret_cols:
 axes[1].set(xlabel="update", ylabel=f"return ({EVAL.curve_rollouts} episodes)", ylim=(0, 1000),
             title="train-context returns")
 axes[1].legend(fontsize=7)
+for c in corr_cols:
+    rows = curve.dropna(subset=[c])
+    axes[2].plot(rows.step, rows[c], marker="o", ms=3, label=c.removeprefix("corr_"))
+axes[2].axhline(0, color="grey", lw=0.5)
+axes[2].set(xlabel="update", ylabel="Spearman ρ", ylim=(-1, 1), title="value map vs true value (train)")
+axes[2].legend(fontsize=7)
 fig.tight_layout()
 plots.savefig(fig, f"fb_curves_seed{seed}")
 plt.show()
@@ -115,8 +122,11 @@ goal_returns = ev.evaluate_tasks(lambda t: fb_lib.make_policy(model, goal_z[t]),
 rng = np.random.default_rng(0)
 random_returns = ev.evaluate_tasks(lambda t: (lambda o: rng.uniform(-1, 1, (len(o), 2))), "train", envs.TASKS,
                                    EVAL.rollouts, EVAL.eval_seed, ENV)
+value_corr = {t: ev.value_map_correlation(lambda o: model.value(o, cfb.task_z(model, LABELS, t, ENV)).cpu().numpy(),
+                                          "train", t, discount=CFG.discount) for t in envs.TASKS}
 table = pd.DataFrame({
     "FB (reward z)": {t: ev.iqm(r) for t, r in reward_returns.items()},
+    "value-map ρ": value_corr,
     "FB (goal z)": {t: ev.iqm(r) for t, r in goal_returns.items()},
     "random policy": {t: ev.iqm(r) for t, r in random_returns.items()},
 })
@@ -140,4 +150,5 @@ for name, rets in (("FB", reward_returns), ("FB_goal", goal_returns), ("random",
         records += ev.return_records(name, "train", task, seed, r)
 common.write_json(f"metrics/fb_seed{seed}.json", {
     "seed": seed, "num_steps": CFG.num_steps, "train_seconds_this_call": round(train_seconds, 1),
-    "device": str(device), "iqm": table.round(2).to_dict(), "returns": records})
+    "device": str(device), "iqm": table.drop(columns="value-map ρ").round(2).to_dict(),
+    "value_map_corr": {t: round(v, 4) for t, v in value_corr.items()}, "returns": records})

@@ -33,7 +33,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 
-from cfb_lib import classifiers as clf_lib, common, config, data, envs, plots
+from cfb_lib import cfb, classifiers as clf_lib, common, config, data, envs, plots
 from cfb_lib.evaluation import EnvConfig
 
 P = config.fill(runtime=runtime, env=env, contexts=contexts, classifiers=classifiers)
@@ -102,6 +102,25 @@ for j, ctx in enumerate(TEST):
 fig.tight_layout()
 plots.savefig(fig, f"clf_rewards_seed{seed}")
 plt.show()
+
+# %% [markdown]
+# ## Do the classifiers find the changed transitions? (the Δr check)
+#
+# The paper's mechanism needs Δr to be low exactly on the train-context transitions that the test
+# context's dynamics make impossible. `cfb.DynamicsOracle` knows which those are: it replays each label's
+# (s, a) in the test context's physics and flags the labels whose recorded s' does not follow. For the
+# 10,000 z-inference labels (the same labels FB uses for this seed), we report the share of the impossible
+# ones that Δr ranks in its lowest decile (chance: 0.1) and the probability that an impossible label gets
+# a lower Δr than a possible one (AUC; chance: 0.5).
+
+# %%
+check = {}
+for ctx in TEST:
+    dr = clfs[ctx.name].delta_r(labels.observation, labels.action, labels.next_observation).numpy()
+    bad = cfb.DynamicsOracle(ctx).changed(labels.observation, labels.action, labels.next_observation)
+    check[ctx.name] = cfb.delta_r_check(dr, bad)
+    summary[ctx.name]["delta_r_check"] = check[ctx.name]
+pd.DataFrame(check).T
 
 # %%
 common.write_json(f"metrics/clf_seed{seed}.json", {"seed": seed, "contexts": summary,

@@ -108,5 +108,7 @@ plots.savefig(fig, f"td7_rollouts_seed{seed}")
 plt.show()
 
 # %%
-common.write_json(f"metrics/td7/seed{seed}.json", {"seed": seed, "num_steps": CFG.num_steps,
-                                                   "train_seconds_this_call": seconds, "returns": records})
+common.write_json(f"metrics/td7/seed{seed}.json", {"seed": seed, "num_steps": CFG.num_steps, "returns": records})
+# wall times go to a file of their own, outside metrics/td7/ (a dependency of the results stage): an identical
+# re-run of TD7 then leaves the results stage up to date
+common.write_json(f"metrics/td7_seconds_seed{seed}.json", {"seed": seed, "train_seconds_this_call": seconds})

@@ -9,7 +9,7 @@ data:
   calibration_episodes: 4
 runtime:
   threads: 1             # tiny networks: one thread avoids OpenMP spin-waiting on a busy machine
-seeds: [0]
+seeds: [0, 1]           # two seeds: the multi-seed statistics and the Ray sweep are exercised
 evaluation: {rollouts: 3, bootstrap_reps: 500, curve_rollouts: 1}
 fb:
   arch: {z_dim: 8, preprocessor_hidden_dim: 32, preprocessor_output_dim: 16, f_hidden_dim: 32, b_hidden_dim: 32,

@@ -190,3 +190,22 @@ def test_dynamics_oracle_flags_only_transitions_the_obstacle_changes():
         cfb.DynamicsOracle(top_left, penalty=0.0)
     with pytest.raises(ValueError, match="obs"):
         oracle.changed(s[:, :2], a, s2)
+
+
+def test_delta_r_check_on_hand_made_cases():
+    from cfb_lib.cfb import delta_r_check
+
+    dr = np.arange(20, dtype=float)  # 0 (lowest) .. 19
+    bad = np.zeros(20, bool)
+    bad[[0, 1]] = True  # the two lowest Δr: found perfectly
+    out = delta_r_check(dr, bad)
+    assert out["n_impossible"] == 2 and out["share_lowest_decile"] == 1.0 and out["auc"] == 1.0
+    bad = np.zeros(20, bool)
+    bad[[18, 19]] = True  # the two highest: the classifiers point the wrong way
+    out = delta_r_check(dr, bad)
+    assert out["share_lowest_decile"] == 0.0 and out["auc"] == 0.0
+    out = delta_r_check(np.zeros(20), bad)  # a constant Δr ranks nothing: every label ties
+    assert out["auc"] == 0.5 and out["share_lowest_decile"] == pytest.approx(0.1)  # ties: chance, not 1
+    assert np.isnan(delta_r_check(dr, np.zeros(20, bool))["share_lowest_decile"])
+    with pytest.raises(ValueError, match="same length"):
+        delta_r_check(dr, np.zeros(5, bool))

@@ -215,6 +215,7 @@ def test_cached_collection_is_reused_and_a_changed_setting_invalidates_it(tmp_pa
     again = data.collect_cached(ctx, 1000, cfg, tmp_path, progress=False)
     np.testing.assert_array_equal(first.observation, again.observation)
     assert again.timing["seconds"] == first.timing["seconds"]  # read back from the cache, not re-measured
+    assert again.timing["from_cache"] and "from_cache" not in first.timing
     lock = data.collect_cached(ctx, 1000, dataclasses.replace(cfg, stagger=False), tmp_path, progress=False)
     assert len(list(tmp_path.glob("*.npz"))) == 2 and len(lock) == 1000
 

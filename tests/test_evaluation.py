@@ -84,3 +84,24 @@ def test_atomic_json_write_replaces_and_leaves_no_temp(tmp_path):
     (tmp_path / "bad.pt").write_bytes(b"garbage")
     with pytest.raises(RuntimeError, match="bad.pt: cannot load checkpoint"):
         common.load_checkpoint(tmp_path / "bad.pt")
+
+
+def test_value_map_correlation_on_maps_with_known_answers():
+    xy, v = ev.true_values("top_middle", "reach_top_right")
+    assert len(xy) > 100 and np.all((v > 0) & (v <= 1))
+    # the true value falls with the planner's path length, not the straight-line distance
+    _, dist = planner.waypoint_field(envs.get_context("top_middle"), "reach_top_right", cell=0.02)
+    assert ev.value_map_correlation(lambda o: -np.hypot(o[:, 0] - 0.15, o[:, 1] - 0.15), "train",
+                                    "reach_top_right") > 0.9
+    grid = np.full(dist.shape, np.nan)
+    grid[envs.cells_of(xy, 0.02)] = v
+    exact = lambda o: grid[envs.cells_of(o[:, :2], 0.02)]
+    assert ev.value_map_correlation(exact, "top_middle", "reach_top_right") == pytest.approx(1.0)
+    assert ev.value_map_correlation(lambda o: -exact(o), "top_middle", "reach_top_right") == pytest.approx(-1.0)
+    # in top_middle the blocked doorway makes straight-line closeness a worse ranking than in train
+    straight = lambda o: -np.hypot(o[:, 0] - 0.15, o[:, 1] - 0.15)
+    assert ev.value_map_correlation(straight, "top_middle", "reach_top_right") < \
+        ev.value_map_correlation(straight, "train", "reach_top_right") - 0.1
+    assert ev.value_map_correlation(lambda o: np.zeros(len(o)), "train", "reach_top_left") == 0.0
+    with pytest.raises(ValueError, match="NaN"):
+        ev.value_map_correlation(lambda o: np.full(len(o), np.nan), "train", "reach_top_left")

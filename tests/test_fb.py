@@ -348,3 +348,74 @@ def test_identical_runs_write_byte_identical_files(tmp_path):
     fb.save_model(model, tmp_path / "seed0.pt")
     fb.save_model(model, tmp_path / "copy" / "other_name.pt")
     assert (tmp_path / "seed0.pt").read_bytes() == (tmp_path / "copy" / "other_name.pt").read_bytes()
+
+
+def test_value_is_the_actors_objective_at_its_own_action():
+
+    torch.manual_seed(0)
+    model = FBModel(FBArch(z_dim=8, preprocessor_hidden_dim=16, preprocessor_output_dim=8, f_hidden_dim=16,
+                           b_hidden_dim=16, actor_hidden_dim=16))
+    obs, z = torch.randn(5, 4), fb.project_z(torch.randn(8))
+    F_out = model.forward_map(obs, model.actor(obs, z.expand(5, -1)), z.expand(5, -1))  # [2, 5, 8]
+    expected = torch.minimum(F_out[0] @ z, F_out[1] @ z)
+    torch.testing.assert_close(model.value(obs, z), expected)
+
+
+def _batch(n=16, seed=0):
+    d = toy_data(n, seed)
+    return [torch.as_tensor(d[k]) for k in ("observation", "action", "next_observation")]
+
+
+def test_per_network_learning_rates_reach_the_optimisers():
+    agent = fb.FBAgent(tiny_cfg(lr=1e-4, lr_b=1e-6, lr_actor=1e-6))
+    assert [g["lr"] for g in agent.fb_opt.param_groups] == [1e-4, 1e-6]
+    assert agent.actor_opt.param_groups[0]["lr"] == 1e-6
+    b0 = [p.detach().clone() for p in agent.model.backward_map.parameters()]
+    f0 = [p.detach().clone() for p in agent.model.forward_map.parameters()]
+    agent.update(*_batch(), torch.Generator().manual_seed(0))
+    db = max((p - q).abs().max().item() for p, q in zip(agent.model.backward_map.parameters(), b0))
+    df = max((p - q).abs().max().item() for p, q in zip(agent.model.forward_map.parameters(), f0))
+    assert db <= 1.1e-6 < 0.5e-4 < df  # Adam's first step moves each weight by about its lr (float32 rounding)
+
+
+def test_gradient_clamp_bounds_every_element():
+    agent = fb.FBAgent(tiny_cfg(grad_clamp=1e-3, lr=1.0))  # lr 1: the step shows the clamped gradient
+    before = [p.detach().clone() for p in agent.model.forward_map.parameters()]
+    agent.update(*_batch(), torch.Generator().manual_seed(0))
+    grads = [p.grad for p in agent._online if p.grad is not None]
+    assert grads and max(g.abs().max().item() for g in grads) <= np.float32(1e-3)
+    assert any((p - q).abs().max() > 0 for p, q in zip(agent.model.forward_map.parameters(), before))
+    with pytest.raises(ConfigError, match="grad_clamp"):
+        from_dict(FBConfig, {"grad_clamp": -1.0}, "fb")
+
+
+def test_orthogonal_init_gives_orthogonal_weights_and_zero_biases():
+    agent = fb.FBAgent(tiny_cfg(init="orthogonal"))
+    lin = [m for m in agent.model.modules() if isinstance(m, nn.Linear)]
+    for m in lin:
+        w = m.weight.detach()
+        gram = w @ w.T if w.shape[0] <= w.shape[1] else w.T @ w
+        torch.testing.assert_close(gram, torch.eye(gram.shape[0]), atol=1e-5, rtol=0)
+        assert m.bias.abs().max() == 0
+    default = fb.FBAgent(tiny_cfg())
+    assert any(m.bias.abs().max() > 0 for m in default.model.modules() if isinstance(m, nn.Linear))
+
+
+def test_mean_of_heads_target_differs_from_min_only_in_the_target():
+    gen = lambda: torch.Generator().manual_seed(0)  # noqa: E731
+    a, b = fb.FBAgent(tiny_cfg()), fb.FBAgent(tiny_cfg(target_heads="mean"))
+    la, lb = a.update(*_batch(), gen()), b.update(*_batch(), gen())
+    assert la[1] == lb[1]  # same init, same batch: the orthonormality loss is identical
+    assert la[0] != lb[0]  # the FB loss sees a different target
+    with pytest.raises(ConfigError, match="target_heads"):
+        from_dict(FBConfig, {"target_heads": "max"}, "fb")
+
+
+def test_position_only_backward_map_ignores_velocity():
+    model = FBModel(FBArch(**TINY_ARCH, b_input="position"))
+    s = torch.tensor([[0.1, 0.2, 0.0, 0.0], [0.1, 0.2, 0.05, -0.05]])
+    out = model.backward_map(s)
+    torch.testing.assert_close(out[0], out[1])
+    assert model.backward_map.net[0].in_features == 2
+    with pytest.raises(ConfigError, match="b_input"):
+        from_dict(FBArch, {"b_input": "velocity"}, "fb.arch")

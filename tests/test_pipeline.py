@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from cfb_lib import config, run_notebook
+from cfb_lib import common, config, run_notebook
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -86,29 +86,24 @@ def smoke_repo(tmp_path_factory):
     """A temporary copy of the repository (tracked and untracked-not-ignored files), smoke profile."""
     before = snapshot(ROOT)
     dst = tmp_path_factory.mktemp("smoke_repo")
-    files = subprocess.run(["git", "ls-files", "--cached", "--others", "--exclude-standard", "-z"], cwd=ROOT,
-                           capture_output=True, text=True, check=True).stdout.split("\0")
-    for f in filter(None, files):
-        src = ROOT / f
-        if src.is_file():
-            (dst / f).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(src, dst / f)
     # as a user runs the README's commands: `.venv/bin/dvc repro` in a clone whose .venv `make setup` made,
     # with no activated environment (PATH has no venv; the copy's cfb_lib comes first for the kernels)
-    (dst / ".venv").symlink_to(Path(sys.executable).parent.parent)
+    common.copy_worktree(ROOT, dst, Path(sys.executable).parent.parent)
     env = {k: v for k, v in os.environ.items() if k not in ("VIRTUAL_ENV", "CFB_PYTHON")}
     env.update({"PATH": "/usr/bin:/bin", "DVC_NO_ANALYTICS": "1", "MUJOCO_GL": "disable", "PYTHONPATH": str(dst)})
-    subprocess.run(["git", "init", "-q"], cwd=dst, check=True)
     subprocess.run([".venv/bin/python", "-m", "cfb_lib.config", "smoke"], cwd=dst, check=True, env=env)
+    # the same start for the Ray sweep (test_ray_sweep_gives_what_serial_dvc_repro_gives): a second copy, before anything has run
+    twin = tmp_path_factory.mktemp("smoke_sweep") / "repo"
+    shutil.copytree(dst, twin, symlinks=True)
     proc = subprocess.run([".venv/bin/dvc", "repro"], cwd=dst, env=env, capture_output=True, text=True, timeout=1500)
     if proc.returncode:
         pytest.fail(f"dvc repro (smoke) failed:\n{proc.stdout[-4000:]}\n{proc.stderr[-4000:]}")
-    return dst, before
+    return dst, before, twin, {**env, "PYTHONPATH": str(twin)}
 
 
 @pytest.mark.slow
 def test_smoke_pipeline_executes_every_notebook(smoke_repo):
-    smoke_repo, before = smoke_repo
+    smoke_repo, before = smoke_repo[:2]
     seeds = config.load_params(smoke_repo / "params.yaml")["seeds"]
     for name, stage in notebook_stages().items():
         argv = stage_command(stage)
@@ -143,3 +138,39 @@ def test_executed_notebooks_carry_no_machine_paths(tmp_path):
     assert json.loads(text)["metadata"]["papermill"]["input_path"] == "notebooks/01_data.py"
     for committed in (ROOT / "reports").glob("*.ipynb"):
         assert str(ROOT) not in committed.read_text(), committed
+
+
+TIMING_KEYS = ("seconds", "timing", "machine", "ms_per_update")
+"""metrics keys that hold wall times or the machine: they differ between any two runs"""
+
+
+def _without_timings(obj):
+    if isinstance(obj, dict):
+        return {k: _without_timings(v) for k, v in obj.items() if not any(t in k for t in TIMING_KEYS)}
+    if isinstance(obj, list):
+        return [_without_timings(v) for v in obj]
+    return obj
+
+
+@pytest.mark.slow
+def test_ray_sweep_gives_what_serial_dvc_repro_gives(smoke_repo):
+    serial, _, twin, env = smoke_repo
+    seeds = config.load_params(twin / "params.yaml")["seeds"]
+    assert len(seeds) >= 2  # several independent items run side by side
+    proc = subprocess.run([".venv/bin/python", "-m", "cfb_lib.sweep"], cwd=twin, env=env, capture_output=True,
+                          text=True, timeout=1500)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert "fb@1 finished" in proc.stdout and "results finished" in proc.stdout
+    assert (twin / "results/table1.csv").read_bytes() == (serial / "results/table1.csv").read_bytes()
+    for f in sorted((serial / "metrics").rglob("*.json")):
+        mine = json.loads((twin / f.relative_to(serial)).read_text())
+        assert _without_timings(mine) == _without_timings(json.loads(f.read_text())), f.name
+    for f in sorted((serial / "metrics").rglob("*.csv")):
+        assert (twin / f.relative_to(serial)).read_bytes() == f.read_bytes(), f.name
+    status = subprocess.run([".venv/bin/dvc", "status"], cwd=twin, env=env, capture_output=True, text=True)
+    assert status.returncode == 0 and "changed" not in status.stdout, status.stdout
+    # a second sweep finds nothing to do
+    again = subprocess.run([".venv/bin/python", "-m", "cfb_lib.sweep"], cwd=twin, env=env, capture_output=True,
+                           text=True, timeout=600)
+    assert again.returncode == 0 and "started" not in again.stdout, again.stdout
+

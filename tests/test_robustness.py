@@ -35,17 +35,8 @@ def check_error(p: dict) -> str:
 
 
 def copy_repo(dst: Path) -> Path:
-    """The repository's tracked and untracked-not-ignored files in `dst`, a fresh git repository, with a
-    link to the test environment as `.venv` (what `make setup` creates in a clone)."""
-    files = subprocess.run(["git", "ls-files", "--cached", "--others", "--exclude-standard", "-z"], cwd=ROOT,
-                           capture_output=True, text=True, check=True).stdout.split("\0")
-    for f in filter(None, files):
-        if (ROOT / f).is_file():
-            (dst / f).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(ROOT / f, dst / f)
-    (dst / ".venv").symlink_to(VENV)
-    subprocess.run(["git", "init", "-q"], cwd=dst, check=True)
-    return dst
+    """The repository's files in `dst`, a fresh git repository, with the test environment as `.venv`."""
+    return common.copy_worktree(ROOT, dst, VENV)
 
 
 def user_env() -> dict:

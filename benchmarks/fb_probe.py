@@ -1,0 +1,75 @@
+"""One trial of the FB study (docs/fb_study.md): FB on the committed train dataset with some `fb` settings changed.
+
+    python benchmarks/fb_probe.py --steps 5000 --eval-every 1000 --set lr_b=1.0e-6 --set init=orthogonal \
+        --out logs/fb_study/metamotivo.json
+
+The default profile's `fb` section with each `--set key=value` applied (dotted keys reach `arch`, e.g.
+`arch.b_input=position`; values are YAML, so write 1.0e-6: YAML reads 1e-6 as a string), trained from
+scratch in a temporary folder. Every
+`--eval-every` updates: the mean train-context return per task over `evaluation.curve_rollouts` episodes
+and the value-map Spearman ρ per task (`cfb.train_context_eval`, what the FB notebook logs). Writes one JSON
+record: the settings, ms per update (evaluations excluded), the evaluations and the CPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import tempfile
+import time
+
+import torch
+import yaml
+
+from cfb_lib import cfb, common, config, data, evaluation as ev
+from cfb_lib import fb as fb_lib
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--steps", type=int, default=5000)
+    ap.add_argument("--eval-every", type=int, default=1000)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="an fb setting to change")
+    ap.add_argument("--out", required=True)
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+    P = config.fill(env=None, fb=None, evaluation=None)
+    fb_section = copy.deepcopy(P["fb"])
+    for kv in a.set:
+        key, _, value = kv.partition("=")
+        *path, last = key.split(".")
+        node = fb_section
+        for k in path:
+            node = node[k]
+        node[last] = yaml.safe_load(value)
+    env = config.from_dict(ev.EnvConfig, P["env"], "env")
+    evc = config.from_dict(ev.EvalConfig, P["evaluation"], "evaluation")
+    cfg = config.from_dict(fb_lib.FBConfig, {**fb_section, "seed": a.seed, "num_steps": a.steps,
+                                             "eval_every": a.eval_every, "checkpoint_every": 0,
+                                             "device": "cpu"}, "fb")
+    train = data.load_dataset("data/datasets/train.npz")
+    labels = cfb.inference_labels(train, cfg.inference_labels, a.seed)
+    evals, eval_seconds = [], [0.0]
+
+    def eval_fn(model, step):
+        t0 = time.perf_counter()
+        out = cfb.train_context_eval(model, labels, env, evc.curve_rollouts, evc.eval_seed + 1_000_000, cfg.discount)
+        evals.append({"step": step, **{k: round(v, 4) for k, v in out.items()}})
+        print(evals[-1], flush=True)
+        eval_seconds[0] += time.perf_counter() - t0
+        return out
+
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        fb_lib.train(cfg, train.arrays(), tmp, eval_fn=eval_fn, progress=False)
+    seconds = time.perf_counter() - t0
+    common.write_json(a.out, {"set": a.set, "steps": a.steps, "seed": a.seed, "threads": a.threads,
+                              "ms_per_update": round(1e3 * (seconds - eval_seconds[0]) / a.steps, 1),
+                              "wall_seconds": round(seconds, 1), "evaluations": evals,
+                              **data.machine_info()})
+
+
+if __name__ == "__main__":
+    main()
