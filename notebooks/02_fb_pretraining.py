@@ -115,14 +115,15 @@ plt.show()
 
 # %%
 goal_z = {t: model.infer_z_goal(np.array([*envs.TARGETS[t], 0.0, 0.0], dtype=np.float32)) for t in envs.TASKS}
-reward_returns = ev.evaluate_tasks(lambda t: cfb.task_policy(model, LABELS, t, ENV), "train", envs.TASKS,
+reward_z = {t: cfb.task_z(model, LABELS, t, ENV) for t in envs.TASKS}  # Eq. 3, once per task
+reward_returns = ev.evaluate_tasks(lambda t: fb_lib.make_policy(model, reward_z[t]), "train", envs.TASKS,
                                    EVAL.rollouts, EVAL.eval_seed, ENV)
 goal_returns = ev.evaluate_tasks(lambda t: fb_lib.make_policy(model, goal_z[t]), "train", envs.TASKS,
                                  EVAL.rollouts, EVAL.eval_seed, ENV)
 rng = np.random.default_rng(0)
 random_returns = ev.evaluate_tasks(lambda t: (lambda o: rng.uniform(-1, 1, (len(o), 2))), "train", envs.TASKS,
                                    EVAL.rollouts, EVAL.eval_seed, ENV)
-value_corr = {t: ev.value_map_correlation(lambda o: model.value(o, cfb.task_z(model, LABELS, t, ENV)).cpu().numpy(),
+value_corr = {t: ev.value_map_correlation(lambda o: model.value(o, reward_z[t]).cpu().numpy(),
                                           "train", t, discount=CFG.discount) for t in envs.TASKS}
 table = pd.DataFrame({
     "FB (reward z)": {t: ev.iqm(r) for t, r in reward_returns.items()},
@@ -135,7 +136,7 @@ table.round(1)
 # %%
 fig, axes = plt.subplots(1, 4, figsize=(10, 2.8))
 for ax, task in zip(axes, envs.TASKS):
-    out = ev.rollout(cfb.task_policy(model, LABELS, task, ENV), "train", task, 5, EVAL.eval_seed,
+    out = ev.rollout(fb_lib.make_policy(model, reward_z[task]), "train", task, 5, EVAL.eval_seed,
                      ENV.reward, ENV.dense_margin, record=True)
     plots.draw_maze(ax, envs.get_context("train"), task, title=f"{task}\nIQM {ev.iqm(reward_returns[task]):.0f}")
     plots.trajectories(ax, out["obs"][..., :2], color="#8e44ad")
