@@ -186,6 +186,8 @@ stages:
           cache: false
       - metrics/cfb_ablation.json:
           cache: false
+      - metrics/cfb_delta_r_weight.json:
+          cache: false
   td7:
     foreach: ${seeds}
     do:
@@ -231,6 +233,45 @@ stages:
       plots:
         - metrics/td7/seed${item}_curves.csv:
             cache: false
+  dataset_size:
+    cmd: sh tools/python -m cfb_lib.run_notebook notebooks/07_dataset_size.py reports/07_dataset_size.ipynb --sections runtime env contexts evaluation cfb classifiers fb seeds
+    deps:
+      - notebooks/07_dataset_size.py
+      - reports/params_check.txt
+      - cfb_lib/__init__.py
+      - cfb_lib/cfb.py
+      - cfb_lib/classifiers.py
+      - cfb_lib/common.py
+      - cfb_lib/config.py
+      - cfb_lib/data.py
+      - cfb_lib/envs.py
+      - cfb_lib/evaluation.py
+      - cfb_lib/fb.py
+      - cfb_lib/planner.py
+      - cfb_lib/plots.py
+      - cfb_lib/rnd.py
+      - data/datasets
+      - data/models/fb
+      - metrics/td7
+    params:
+      - runtime
+      - env
+      - contexts
+      - evaluation
+      - cfb
+      - classifiers
+      - fb
+      - seeds
+    outs:
+      - reports/07_dataset_size.ipynb:
+          cache: false
+      - figures/cfb_dataset_size.png:
+          cache: false
+      - figures/cfb_dataset_size.pdf:
+          cache: false
+    metrics:
+      - metrics/cfb_dataset_size.json:
+          cache: false
   results:
     cmd: sh tools/python -m cfb_lib.run_notebook notebooks/06_results.py reports/06_results.ipynb --sections env contexts evaluation seeds train_tasks
     deps:

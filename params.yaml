@@ -1,7 +1,7 @@
 # Parameters of every stage. This file is the `default` profile (what `dvc repro` runs).
 # Other profiles (profiles/smoke.yaml, profiles/paper.yaml) are overlays: `make profile PROFILE=paper`.
 runtime:
-  threads: 0             # torch CPU threads (0: torch's default, one per core)
+  threads: 1             # torch CPU threads (0: torch's default, one per core); 1: two stages side by side beat one with 2 threads (README)
 
 contexts:
   train:
@@ -66,26 +66,27 @@ evaluation:
   eval_seed: 10000       # environment seed of the first evaluation episode
   curve_rollouts: 5      # episodes per task of the periodic evaluations in learning curves
 
-fb:                      # Forward-Backward (paper: Table 3 = profiles/paper.yaml); reduced widths and steps
+fb:                      # Forward-Backward (paper: Table 3 = profiles/paper.yaml); reduced widths and steps (docs/fb_study.md)
   arch:
     z_dim: 100
-    preprocessor_hidden_dim: 256
+    preprocessor_hidden_dim: 128
     preprocessor_hidden_layers: 2
-    preprocessor_output_dim: 256
-    f_hidden_dim: 256
+    preprocessor_output_dim: 128
+    f_hidden_dim: 128
     f_hidden_layers: 2
-    b_hidden_dim: 256
+    b_hidden_dim: 128
     b_hidden_layers: 3
-    actor_hidden_dim: 256
+    actor_hidden_dim: 128
     actor_hidden_layers: 2
     b_input: state       # state (the paper) | position (B sees x, y only)
-  lr: 0.0001
+  lr: 0.0003             # paper 1e-4 (docs/fb_study.md)
   lr_f: null             # per-network learning rates (null: lr)
   lr_b: null
   lr_actor: null
   grad_clamp: null       # clamp each gradient element to +-grad_clamp (null: off)
-  init: default          # default (PyTorch) | orthogonal (orthogonal weights, zero biases)
+  init: orthogonal       # default (PyTorch) | orthogonal (orthogonal weights, zero biases, as the public FB code)
   target_heads: min      # FB target over the two F heads: min (the paper) | mean
+  standardize_obs: false # networks see z-scored observations (statistics of the train data; the paper: raw)
   batch_size: 256
   discount: 0.99
   tau: 0.01
@@ -93,7 +94,7 @@ fb:                      # Forward-Backward (paper: Table 3 = profiles/paper.yam
   z_mix_ratio: 0.5
   policy_noise: 0.2
   noise_clip: 0.3
-  num_steps: 120000
+  num_steps: 60000
   inference_labels: 10000
   log_every: 500
   eval_every: 5000
@@ -120,11 +121,13 @@ cfb:
   ablation_steps: 3000
   ablation_labels: [1000, 10000, 100000]
   oracle_penalty: 1.0    # diagnostic: Δr from the true test dynamics (not the paper's method)
+  scale_ablation: [0.1, 0.3, 1.0, 3.0]  # delta_r_scale values of the Δr-weight ablation (every test context)
+  dataset_sizes: [1000, 3000, 10000, 30000, 100000]  # |d_c| of the dataset-size study (stage dataset_size)
 
 td7:                     # offline TD7 oracle (Table 4 = profiles/paper.yaml); reduced widths and steps
   batch_size: 256
   discount: 0.99
-  target_update_every: 250
+  target_update_every: 25  # hard target copies every 25 updates: 640 over 16k updates (paper: 250 over 1M; docs/td7_study.md)
   target_policy_noise: 0.2
   noise_clip: 0.5
   policy_freq: 2

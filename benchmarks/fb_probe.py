@@ -4,8 +4,7 @@
         --out logs/fb_study/metamotivo.json
 
 The default profile's `fb` section with each `--set key=value` applied (dotted keys reach `arch`, e.g.
-`arch.b_input=position`; values are YAML, so write 1.0e-6: YAML reads 1e-6 as a string), trained from
-scratch in a temporary folder. Every
+`arch.b_input=position`; values are read as YAML), trained from scratch in a temporary folder. Every
 `--eval-every` updates: the mean train-context return per task over `evaluation.curve_rollouts` episodes
 and the value-map Spearman ρ per task (`cfb.train_context_eval`, what the FB notebook logs). Writes one JSON
 record: the settings, ms per update (evaluations excluded), the evaluations and the CPU.
@@ -18,10 +17,11 @@ import copy
 import tempfile
 import time
 
+import numpy as np
 import torch
 import yaml
 
-from cfb_lib import cfb, common, config, data, evaluation as ev
+from cfb_lib import cfb, common, config, data, envs, evaluation as ev
 from cfb_lib import fb as fb_lib
 
 
@@ -33,9 +33,25 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="an fb setting to change")
     ap.add_argument("--out", required=True)
+    ap.add_argument("--constant-actions", action="store_true",
+                    help="instead of training: the returns of the 9 constant actions {-1, 0, 1}^2 on the same "
+                         "evaluation spawns, to recognise an actor collapsed onto a corner of the action box")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     P = config.fill(env=None, fb=None, evaluation=None)
+    if a.constant_actions:
+        env = config.from_dict(ev.EnvConfig, P["env"], "env")
+        evc = config.from_dict(ev.EvalConfig, P["evaluation"], "evaluation")
+        rows = []
+        for ax in (-1.0, 0.0, 1.0):
+            for ay in (-1.0, 0.0, 1.0):
+                act = np.array([ax, ay], dtype=np.float32)
+                rets = ev.evaluate_tasks(lambda t: (lambda o: np.tile(act, (len(o), 1))), "train", envs.TASKS,
+                                         evc.curve_rollouts, evc.eval_seed + 1_000_000, env)
+                rows.append({"action": [ax, ay], **{f"return_{t}": round(float(np.mean(r)), 4) for t, r in rets.items()}})
+                print(rows[-1], flush=True)
+        common.write_json(a.out, {"constant_actions": rows, "episodes": evc.curve_rollouts})
+        return
     fb_section = copy.deepcopy(P["fb"])
     for kv in a.set:
         key, _, value = kv.partition("=")

@@ -2,10 +2,13 @@
 
     python benchmarks/fb_update.py --arch paper --json [--steps N] [--threads T]
     python benchmarks/fb_update.py --arch default --f-hidden 512 --batch-size 512 --json
+    python benchmarks/fb_update.py --arch default --precisions fp32 --variants eager,fused_heads,compile
 
 Prints the median ms per update over `--steps` timed updates (after `--warmup` untimed ones), the matmul
 GFLOP/s this achieves, and the machine's fp32 (and bf16) GEMM GFLOP/s, measured with a big torch.mm before and
-after the updates (the median of both series; the peak varies with the load of the machine).
+after the updates (the median of both series; the peak varies with the load of the machine). `--variants`
+times rewrites of the fp32 update beside the library's own in one run: `fused_heads` (the two F heads as one
+matmul, then batched matmuls) and `compile` (torch.compile of the whole update).
 
 FLOP count (matmuls only; 1 MAC = 2 FLOP; n = batch, d = z_dim; a Linear(i, o) costs i*o MAC per sample):
   forward                     1x  every Linear that runs
@@ -35,11 +38,12 @@ import time
 from pathlib import Path
 
 import torch
+import torch.nn.functional as nnf
 from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from cfb_lib.fb import FBAgent, FBArch, FBConfig  # noqa: E402
+from cfb_lib.fb import FBAgent, FBArch, FBConfig, ForwardMap  # noqa: E402
 
 ARCHS = {
     "paper": dict(arch={}, batch_size=512),
@@ -88,8 +92,45 @@ def gemm_gflops(dtype: torch.dtype, size: int, reps: int) -> list[float]:
     return out
 
 
-def time_updates(cfg: FBConfig, warmup: int, steps: int, n_data: int = 100_000) -> tuple[list[float], FBAgent]:
+def fused_heads_forward(self: ForwardMap, obs: torch.Tensor, action: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+    """ForwardMap.forward with the two heads as one computation: the first layers as one [2P -> 2H] matmul,
+    the later ones as batched matmuls over the heads. Same parameters, same math (the `fused_heads` variant)."""
+    h = torch.cat([self.pre_sa(torch.cat([obs, action], -1)), self.pre_sz(torch.cat([obs, z], -1))], -1)  # [n, 2P]
+    lins = [[m for m in head if isinstance(m, nn.Linear)] for head in self.heads]
+    norms = [head[1] for head in self.heads]
+    H = lins[0][0].out_features
+    x = nnf.linear(h, torch.cat([l[0].weight for l in lins]), torch.cat([l[0].bias for l in lins]))  # [n, 2H]
+    x = nnf.layer_norm(x.view(-1, 2, H).transpose(0, 1), (H,), eps=norms[0].eps)  # [2, n, H]
+    x = torch.tanh(torch.addcmul(torch.stack([m.bias for m in norms]).unsqueeze(1), x,
+                                 torch.stack([m.weight for m in norms]).unsqueeze(1)))
+    for k in range(1, len(lins[0])):
+        W = torch.stack([lins[0][k].weight, lins[1][k].weight]).transpose(1, 2)  # [2, in, out]
+        x = torch.baddbmm(torch.stack([lins[0][k].bias, lins[1][k].bias]).unsqueeze(1), x, W)  # [2, n, out]
+        if k < len(lins[0]) - 1:
+            x = torch.relu(x)
+    return x.float()  # [2, n, d]
+
+
+VARIANTS = ("eager", "fused_heads", "compile")
+
+
+def time_updates(cfg: FBConfig, warmup: int, steps: int, n_data: int = 100_000,
+                 variant: str = "eager") -> tuple[list[float], FBAgent]:
+    """ms of `steps` updates after `warmup` ones; variant 'fused_heads' swaps ForwardMap.forward for
+    `fused_heads_forward`, 'compile' wraps the update in torch.compile (its compile time is in the warm-up)."""
+    original = ForwardMap.forward
+    if variant == "fused_heads":
+        ForwardMap.forward = fused_heads_forward
+    try:
+        return _time_updates(cfg, warmup, steps, n_data, variant == "compile")
+    finally:
+        ForwardMap.forward = original
+
+
+def _time_updates(cfg: FBConfig, warmup: int, steps: int, n_data: int, compiled: bool) -> tuple[list[float], FBAgent]:
     agent = FBAgent(cfg, "cpu")
+    if compiled:
+        agent.update = torch.compile(agent.update)
     gen = torch.Generator().manual_seed(0)
     obs = torch.rand(n_data, cfg.arch.obs_dim) * 0.6 - 0.3
     act = torch.rand(n_data, cfg.arch.action_dim) * 2 - 1
@@ -118,6 +159,8 @@ def main(argv=None) -> dict:
     p.add_argument("--warmup", type=int, default=2, help="untimed updates per precision")
     p.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
     p.add_argument("--precisions", default="fp32,bf16", help="comma-separated subset of fp32,bf16")
+    p.add_argument("--variants", default="eager", help=f"comma-separated subset of {','.join(VARIANTS)} (fp32 only), "
+                   "each timed in this run beside the others")
     p.add_argument("--gemm-size", type=int, default=4096)
     p.add_argument("--gemm-reps", type=int, default=3, help="big-GEMM repetitions before and after the updates")
     for name in FBArch.__dataclass_fields__:
@@ -138,11 +181,17 @@ def main(argv=None) -> dict:
     peak16 = gemm_gflops(torch.bfloat16, args.gemm_size, args.gemm_reps)
     results = {}
     flops = nominal = None
-    for prec in args.precisions.split(","):
+    variants = args.variants.split(",")
+    if not set(variants) <= set(VARIANTS):
+        p.error(f"--variants: unknown {sorted(set(variants) - set(VARIANTS))}; choose from {', '.join(VARIANTS)}")
+    runs = [(prec, "eager") for prec in args.precisions.split(",")]
+    runs += [("fp32", v) for v in variants if v != "eager"]
+    for prec, variant in runs:
         cfg = FBConfig(arch=FBArch(**arch), batch_size=batch, bf16=(prec == "bf16"), device="cpu")
-        times, agent = time_updates(cfg, args.warmup, args.steps)
+        times, agent = time_updates(cfg, args.warmup + (3 if variant == "compile" else 0), args.steps, variant=variant)
         flops, nominal = count_flops(agent, batch)
-        results[prec] = {"ms_per_update": round(statistics.median(times), 2), "ms_all": [round(t, 1) for t in times]}
+        key = prec if variant == "eager" else f"{prec}_{variant}"
+        results[key] = {"ms_per_update": round(statistics.median(times), 2), "ms_all": [round(t, 1) for t in times]}
         del agent
     peak32 += gemm_gflops(torch.float32, args.gemm_size, args.gemm_reps)
     peak16 += gemm_gflops(torch.bfloat16, args.gemm_size, args.gemm_reps)

@@ -116,10 +116,18 @@ class CFBConfig:
     """numbers of labelled transitions K of the ablation"""
     oracle_penalty: float = 1.0
     """diagnostic: Δr = -oracle_penalty on labels the test context's true dynamics forbid (DynamicsOracle)"""
+    scale_ablation: list[float] = dataclasses.field(default_factory=lambda: [0.1, 0.3, 1.0, 3.0])
+    """delta_r_scale values of the Δr-weight ablation in every test context (the paper's method: 1)"""
+    dataset_sizes: list[int] = dataclasses.field(default_factory=lambda: [1_000, 3_000, 10_000, 30_000, 100_000])
+    """sizes |d_c| of the test-context data the classifiers train on, in the dataset-size study"""
 
     def __post_init__(self) -> None:
         if self.ablation_steps <= 0 or any(k <= 0 for k in self.ablation_labels):
             raise ValueError("cfb.ablation_steps and cfb.ablation_labels must be positive")
+        if not self.dataset_sizes or not all(n >= 2 for n in self.dataset_sizes):
+            raise ValueError(f"cfb.dataset_sizes: need sizes >= 2, got {self.dataset_sizes!r}")
+        if not all(v >= 0 for v in self.scale_ablation):
+            raise ValueError(f"cfb.scale_ablation: every scale must be >= 0, got {self.scale_ablation!r}")
         if not self.oracle_penalty > 0:
             raise ValueError(f"cfb.oracle_penalty must be > 0, got {self.oracle_penalty!r}")
 
@@ -150,18 +158,55 @@ def task_z(model, labels: "Dataset", task: str, env_cfg, classifier=None, delta_
     return z
 
 
+def delta_r_weight(model, labels: "Dataset", task: str, env_cfg, classifier) -> dict:
+    """How much of CFB's z comes from Δr rather than the task reward (the FB issue's Eq. 3 check).
+
+    With e_r = mean_k r_k B(s'_k) and e_Δ = mean_k Δr_k B(s'_k) (CFB's z is the direction of e_r + e_Δ):
+    `ratio` = ‖e_Δ‖ / ‖e_r‖ (> 1: Δr dominates z), `cos_fb_cfb` = cos(z_FB, z_CFB) (1: Δr changes nothing),
+    and the mean of r and Δr over the labels. `model` needs `reward_embedding`.
+    """
+    r = labels.rewards(task, env_cfg.reward, env_cfg.dense_margin).astype(np.float32)  # [K]
+    dr = classifier.delta_r(labels.observation, labels.action, labels.next_observation)
+    dr = (dr.detach().cpu().numpy() if isinstance(dr, torch.Tensor) else np.asarray(dr)).reshape(-1)  # [K]
+    e_r = model.reward_embedding(labels.next_observation, r)  # [d]
+    e_d = model.reward_embedding(labels.next_observation, dr.astype(np.float32))  # [d]
+    cos = torch.nn.functional.cosine_similarity(e_r, e_r + e_d, dim=0)
+    return {"norm_r_B": float(e_r.norm()), "norm_delta_r_B": float(e_d.norm()),
+            "ratio": float(e_d.norm() / e_r.norm().clamp_min(1e-12)), "cos_fb_cfb": float(cos),
+            "mean_r": float(r.mean()), "mean_delta_r": float(dr.mean())}
+
+
+def actor_saturation(model, zs: list, n: int = 512, seed: int = 0) -> float:
+    """Share of action components with |a| > 0.99 for `n` random free states (zero velocity) and each z.
+
+    A DDPG-style actor can collapse onto a corner of the action box, the same action everywhere (tanh
+    saturated, so its gradient vanishes); this is how that failure shows before any return does."""
+    from cfb_lib import envs
+
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(-envs.JOINT_RANGE, envs.JOINT_RANGE, (4 * n, 2))
+    xy = xy[envs.get_context("train").free_mask(xy, envs.BALL_RADIUS)][:n]
+    obs = np.concatenate([xy, np.zeros_like(xy)], -1).astype(np.float32)  # [n, 4]
+    sat = [(model.act(obs, z).abs() > 0.99).float().mean().item() for z in zs]
+    return float(np.mean(sat))
+
+
 def train_context_eval(model, labels: "Dataset", env_cfg, episodes: int, seed: int, discount: float) -> dict:
     """The learning-curve evaluation of an FB model in the train context, per task: the mean return over
-    `episodes` rollouts (z from `labels`, Eq. 3) and the value-map Spearman ρ (`evaluation.value_map_correlation`)."""
+    `episodes` rollouts (z from `labels`, Eq. 3), the value-map Spearman ρ (`evaluation.value_map_correlation`)
+    and the share of detour cells where greedy ascent on the value map goes the right way (`value_map_ascent`);
+    plus `actor_saturation` (share of saturated action components over states and the four z)."""
     from cfb_lib import envs, evaluation, fb
 
     zs = {t: task_z(model, labels, t, env_cfg) for t in envs.TASKS}
     rets = evaluation.evaluate_tasks(lambda t: fb.make_policy(model, zs[t]), "train", envs.TASKS, episodes, seed,
                                      env_cfg)
     out = {f"return_{t}": float(np.mean(r)) for t, r in rets.items()}
+    out["actor_saturation"] = actor_saturation(model, list(zs.values()))
     for t in envs.TASKS:
-        out[f"corr_{t}"] = evaluation.value_map_correlation(lambda o: model.value(o, zs[t]).cpu().numpy(), "train",
-                                                            t, discount=discount)
+        value_fn = lambda o, t=t: model.value(o, zs[t]).cpu().numpy()  # noqa: E731
+        out[f"corr_{t}"] = evaluation.value_map_correlation(value_fn, "train", t, discount=discount)
+        out[f"ascent_{t}"] = evaluation.value_map_ascent(value_fn, "train", t)
     return out
 
 

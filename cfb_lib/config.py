@@ -9,6 +9,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import os
+import re
 import types
 import typing
 from pathlib import Path
@@ -21,6 +22,9 @@ T = TypeVar("T")
 
 class ConfigError(ValueError):
     """A params.yaml section or key is missing, unknown or has an invalid value."""
+
+
+_YAML11_EXP_FLOAT = re.compile(r"^[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+$")
 
 
 def _check_type(value: Any, tp: Any, where: str) -> Any:
@@ -64,6 +68,8 @@ def _check_type(value: Any, tp: Any, where: str) -> Any:
             raise ConfigError(f"{where}: {value!r} is not one of {list(args)}")
         return value
     if tp is float:
+        if isinstance(value, str) and _YAML11_EXP_FLOAT.match(value):
+            return float(value)  # YAML 1.1 (PyYAML) reads 1e-6 as a string; it is a number to any reader
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{where}: expected a number, got {value!r}")
         return float(value)

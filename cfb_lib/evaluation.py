@@ -179,20 +179,30 @@ TOP_SPEED = 0.002
 """the ball's top speed in metres per control step (terminal speed 0.1 m/s x 0.02 s)"""
 
 
-def true_values(context: str | envs.Context, task: str, cell: float = 0.02,
-                discount: float = 0.99) -> tuple[np.ndarray, np.ndarray]:
+DETOUR_FACTOR = 1.2
+"""a cell is a detour cell when its free path to the target is longer than this times the straight line"""
+
+
+def true_values(context: str | envs.Context, task: str, cell: float = 0.02, discount: float = 0.99,
+                region: str = "all") -> tuple[np.ndarray, np.ndarray]:
     """(positions [m, 2], gamma^(steps to the target) [m]) on the reachable grid cells of `context`.
 
     Steps are the planner's shortest free path length over the ball's top speed: a lower bound of the
-    time to the target, so these values are an optimistic but correctly ranked value map.
+    time to the target, so these values are an optimistic but correctly ranked value map. region='detour'
+    keeps only the cells whose free path exceeds DETOUR_FACTOR x the straight line (a wall is in the way).
     """
     from cfb_lib import planner
 
+    if region not in ("all", "detour"):
+        raise ValueError(f"region must be 'all' or 'detour', got {region!r}")
     ctx = envs.get_context(context)
     xs, ys = envs.grid_centers(cell)
     X, Y = np.meshgrid(xs, ys)
     _, dist = planner.waypoint_field(ctx, task, cell=cell)
     ok = envs.reachable_mask(ctx, cell) & np.isfinite(dist)
+    if region == "detour":
+        tx, ty = envs.TARGETS[envs.check_task(task)]
+        ok &= dist > DETOUR_FACTOR * np.hypot(X - tx, Y - ty) + cell
     return np.stack([X[ok], Y[ok]], -1), discount ** (dist[ok] / TOP_SPEED)
 
 
@@ -200,8 +210,8 @@ def value_map_correlation(value_fn: Callable[[np.ndarray], np.ndarray], context:
                           cell: float = 0.02, discount: float = 0.99) -> float:
     """Spearman correlation between a learnt value map and the true one (`true_values`) at zero velocity.
 
-    `value_fn(obs [m, 4]) -> [m]`. A graded diagnostic: it rises before any rollout reaches the target,
-    so a short run says whether the values point the right way round the walls (1: perfectly ranked).
+    `value_fn(obs [m, 4]) -> [m]`. A graded diagnostic: it rises before any rollout reaches the target.
+    It is high (0.94) even for a myopic "closer is better" map; `value_map_ascent` is the sharper test.
     """
     from scipy.stats import spearmanr
 
@@ -214,3 +224,44 @@ def value_map_correlation(value_fn: Callable[[np.ndarray], np.ndarray], context:
         return 0.0  # a constant map ranks nothing
     return float(spearmanr(est, v).statistic)
 
+
+
+def value_map_ascent(value_fn: Callable[[np.ndarray], np.ndarray], context: str | envs.Context, task: str,
+                     cell: float = 0.02, region: str = "detour") -> float:
+    """Share of grid cells where greedy ascent on the learnt value map goes the right way round the walls.
+
+    For each reachable cell of `region` ('detour': a wall blocks the straight line to the target; 'all'),
+    the reachable 4-neighbour with the highest learnt value (zero velocity) must be strictly closer to the
+    target along the planner's free path. The true map scores 1; a myopic "closer is better" map fails
+    where the straight line runs into a wall. `value_fn(obs [m, 4]) -> [m]`.
+    """
+    from cfb_lib import planner
+
+    ctx = envs.get_context(context)
+    xy, _ = true_values(ctx, task, cell, region=region)
+    if len(xy) == 0:
+        return float("nan")
+    _, dist = planner.waypoint_field(ctx, task, cell=cell)  # [ny, nx] free path length (m)
+    ok = envs.reachable_mask(ctx, cell) & np.isfinite(dist)
+    xs, ys = envs.grid_centers(cell)
+    X, Y = np.meshgrid(xs, ys)
+    grid_obs = np.stack([X[ok], Y[ok], np.zeros(ok.sum()), np.zeros(ok.sum())], -1).astype(np.float32)  # [m, 4]
+    est = np.asarray(value_fn(grid_obs), dtype=np.float64).reshape(-1)
+    if not np.isfinite(est).all():
+        raise ValueError("value_map_ascent: the value map holds NaN or inf")
+    V = np.full(ok.shape, -np.inf)
+    V[ok] = est
+    iy, ix = envs.cells_of(xy, cell)
+    right = counted = 0
+    for y, x in zip(iy, ix):
+        best, best_d, closer = -np.inf, np.inf, False
+        for dy, dx in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+            ny, nx = y + dy, x + dx
+            if 0 <= ny < ok.shape[0] and 0 <= nx < ok.shape[1] and ok[ny, nx]:
+                closer |= dist[ny, nx] < dist[y, x]
+                if V[ny, nx] > best:
+                    best, best_d = V[ny, nx], dist[ny, nx]
+        if closer:  # the target's own cell has no way down and is not counted
+            counted += 1
+            right += best_d < dist[y, x]
+    return float(right / counted) if counted else float("nan")

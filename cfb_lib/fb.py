@@ -115,6 +115,8 @@ class FBConfig:
     """weight init: 'default' (PyTorch's) or 'orthogonal' (orthogonal weights, zero biases, as controllable_agent)"""
     target_heads: str = "min"
     """FB target from the two target F heads: 'min' (the paper's) or 'mean' (metamotivo; the actor still uses min)"""
+    standardize_obs: bool = False
+    """networks see observations z-scored with the train data's mean and std (stored in the model; paper: raw)"""
     batch_size: int = 512
     """transitions per update (the paper halves zero-shot-rl's 1024)"""
     discount: float = 0.99
@@ -257,6 +259,13 @@ class FBModel(nn.Module):
         self.forward_map = ForwardMap(self.arch)
         self.backward_map = BackwardMap(self.arch)
         self.actor = Actor(self.arch)
+        # observation standardisation (FBConfig.standardize_obs): identity unless set from the data
+        self.register_buffer("obs_loc", torch.zeros(self.arch.obs_dim))  # [obs_dim]
+        self.register_buffer("obs_scale", torch.ones(self.arch.obs_dim))  # [obs_dim]
+
+    def normalize(self, obs: Tensor) -> Tensor:
+        """What the networks see: (obs - obs_loc) / obs_scale (the identity unless standardize_obs was on)."""
+        return (obs - self.obs_loc) / self.obs_scale
 
     @property
     def device(self) -> torch.device:
@@ -266,27 +275,33 @@ class FBModel(nn.Module):
         return torch.as_tensor(x, dtype=torch.float32, device=self.device)
 
     @torch.no_grad()
-    def infer_z(self, next_obs: Tensor, rewards: Tensor, batch_size: int = 4096) -> Tensor:
-        """Eq. 3: z = sqrt(d) * normalize(mean_k r_k B(s'_k)); next_obs [K, obs_dim], rewards [K] -> [d]."""
+    def reward_embedding(self, next_obs: Tensor, rewards: Tensor, batch_size: int = 4096) -> Tensor:
+        """mean_k r_k B(s'_k), the unnormalised z of Eq. 3; next_obs [K, obs_dim], rewards [K] -> [d]."""
         next_obs, rewards = self._tensor(next_obs), self._tensor(rewards).reshape(-1)
         if next_obs.ndim != 2 or next_obs.shape[0] != rewards.shape[0] or rewards.shape[0] == 0:
             raise ValueError(f"infer_z: need next_obs [K, obs_dim] and rewards [K] with K >= 1, got "
                              f"{tuple(next_obs.shape)} and {tuple(rewards.shape)}")
         z = torch.zeros(self.arch.z_dim, device=self.device)  # [d]
         for i in range(0, rewards.shape[0], batch_size):
-            z += rewards[i:i + batch_size] @ self.backward_map(next_obs[i:i + batch_size])  # [k] @ [k, d] -> [d]
-        return project_z(z / rewards.shape[0])
+            B = self.backward_map(self.normalize(next_obs[i:i + batch_size]))  # [k, d]
+            z += rewards[i:i + batch_size] @ B  # [k] @ [k, d] -> [d]
+        return z / rewards.shape[0]
+
+    @torch.no_grad()
+    def infer_z(self, next_obs: Tensor, rewards: Tensor, batch_size: int = 4096) -> Tensor:
+        """Eq. 3: z = sqrt(d) * normalize(mean_k r_k B(s'_k)); next_obs [K, obs_dim], rewards [K] -> [d]."""
+        return project_z(self.reward_embedding(next_obs, rewards, batch_size))
 
     @torch.no_grad()
     def infer_z_goal(self, goal_obs: Tensor) -> Tensor:
         """Goal-reaching task: z = B(goal) (already on the sphere); goal_obs [obs_dim] -> [d]."""
-        return self.backward_map(self._tensor(goal_obs).reshape(1, -1))[0]
+        return self.backward_map(self.normalize(self._tensor(goal_obs).reshape(1, -1)))[0]
 
     @torch.no_grad()
     def value(self, obs: Tensor, z: Tensor) -> Tensor:
         """Q_z at the policy's own action: min_k F_k(s, pi(s, z), z)^T z (the actor's objective); obs [n, obs_dim],
         z [d] -> [n]."""
-        obs, z = self._tensor(obs), self._tensor(z)
+        obs, z = self.normalize(self._tensor(obs)), self._tensor(z)
         if z.ndim == 1:
             z = z.expand(obs.shape[0], -1)  # [n, d]
         F_out = self.forward_map(obs, self.actor(obs, z), z)  # [2, n, d]
@@ -295,7 +310,7 @@ class FBModel(nn.Module):
     @torch.no_grad()
     def act(self, obs: Tensor, z: Tensor) -> Tensor:
         """Mean action of pi_z (no noise); obs [n, obs_dim], z [d] or [n, d] -> [n, action_dim]."""
-        obs, z = self._tensor(obs), self._tensor(z)
+        obs, z = self.normalize(self._tensor(obs)), self._tensor(z)
         if z.ndim == 1:
             z = z.expand(obs.shape[0], -1)  # [n, d]
         return self.actor(obs, z)
@@ -326,7 +341,8 @@ def load_model(path, map_location: str | torch.device = "cpu") -> FBModel:
     if not isinstance(state, dict) or state.get("format") != MODEL_FORMAT:
         raise ValueError(f"{path}: not an FB model file (expected format {MODEL_FORMAT!r})")
     model = FBModel(from_dict(FBArch, state["arch"], "arch"))
-    model.load_state_dict(state["state_dict"])
+    weights = {"obs_loc": model.obs_loc, "obs_scale": model.obs_scale, **state["state_dict"]}  # older files: identity
+    model.load_state_dict(weights)
     return model.to(map_location)
 
 
@@ -558,6 +574,11 @@ def train(cfg: FBConfig, data: dict[str, np.ndarray], out_dir, *, eval_fn: Calla
     fingerprint = data_fingerprint(data)
     n_data = ds["observation"].shape[0]
     agent = FBAgent(cfg, device)
+    if cfg.standardize_obs:  # the networks train on z-scored observations; the model keeps the statistics
+        agent.model.obs_loc.copy_(ds["observation"].mean(0))
+        agent.model.obs_scale.copy_(ds["observation"].std(0).clamp_min(1e-6))
+        ds["observation"] = agent.model.normalize(ds["observation"])
+        ds["next_observation"] = agent.model.normalize(ds["next_observation"])
     gen = torch.Generator(device=device)
     gen.manual_seed(cfg.seed)
     step, curve = 0, []

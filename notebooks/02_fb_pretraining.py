@@ -57,9 +57,16 @@ pd.Series(config.to_dict(CFG.arch)).to_frame("arch").T
 
 # %%
 def eval_fn(model, step):
-    """Mean return per task, and the value-map diagnostic: Spearman ρ between V_z(s) = min_k F_k(s, π(s, z), z)·z
-    on the reachable grid (zero velocity) and the true γ^(steps to target) from the planner's path length."""
+    """Mean return per task, and two value-map diagnostics of V_z(s) = min_k F_k(s, π(s, z), z)·z on the reachable
+    grid (zero velocity): the Spearman ρ with the true γ^(steps to target) from the planner's path length, and
+    the ascent share, the share of cells behind a wall where V's best neighbour is closer along the free path
+    (a myopic "closer is better" map scores about 0.65 there, the true map 1)."""
     return cfb.train_context_eval(model, LABELS, ENV, EVAL.curve_rollouts, EVAL.eval_seed + 1_000_000, CFG.discount)
+
+
+MYOPIC_ASCENT = float(np.mean([ev.value_map_ascent(  # the reference line: a straight-line "closer is better" map
+    lambda o, t=t: -np.hypot(o[:, 0] - envs.TARGETS[t][0], o[:, 1] - envs.TARGETS[t][1]), "train", t)
+    for t in envs.TASKS]))
 
 
 # %% [markdown]
@@ -86,7 +93,8 @@ print(f"trained {CFG.num_steps:,} updates in {train_seconds / 60:.1f} min (this 
 loss_cols = [c for c in curve.columns if c.endswith("_loss")]
 ret_cols = [c for c in curve.columns if c.startswith("return_")]
 corr_cols = [c for c in curve.columns if c.startswith("corr_")]
-fig, axes = plt.subplots(1, 3, figsize=(13.5, 3))
+ascent_cols = [c for c in curve.columns if c.startswith("ascent_")]
+fig, axes = plt.subplots(1, 4, figsize=(17, 3))
 for c in loss_cols:
     axes[0].plot(curve.step, curve[c], label=c)
 axes[0].set(xlabel="update", ylabel="loss", title=f"FB losses (seed {seed})")
@@ -103,6 +111,12 @@ for c in corr_cols:
 axes[2].axhline(0, color="grey", lw=0.5)
 axes[2].set(xlabel="update", ylabel="Spearman ρ", ylim=(-1, 1), title="value map vs true value (train)")
 axes[2].legend(fontsize=7)
+for c in ascent_cols:
+    rows = curve.dropna(subset=[c])
+    axes[3].plot(rows.step, rows[c], marker="o", ms=3, label=c.removeprefix("ascent_"))
+axes[3].axhline(MYOPIC_ASCENT, color="grey", lw=0.8, ls="--", label="straight-line map")
+axes[3].set(xlabel="update", ylabel="share of cells", ylim=(0, 1), title="value ascent goes round walls")
+axes[3].legend(fontsize=7)
 fig.tight_layout()
 plots.savefig(fig, f"fb_curves_seed{seed}")
 plt.show()
@@ -125,9 +139,12 @@ random_returns = ev.evaluate_tasks(lambda t: (lambda o: rng.uniform(-1, 1, (len(
                                    EVAL.rollouts, EVAL.eval_seed, ENV)
 value_corr = {t: ev.value_map_correlation(lambda o: model.value(o, reward_z[t]).cpu().numpy(),
                                           "train", t, discount=CFG.discount) for t in envs.TASKS}
+value_ascent = {t: ev.value_map_ascent(lambda o: model.value(o, reward_z[t]).cpu().numpy(), "train", t)
+                for t in envs.TASKS}
 table = pd.DataFrame({
     "FB (reward z)": {t: ev.iqm(r) for t, r in reward_returns.items()},
     "value-map ρ": value_corr,
+    "ascent share": value_ascent,
     "FB (goal z)": {t: ev.iqm(r) for t, r in goal_returns.items()},
     "random policy": {t: ev.iqm(r) for t, r in random_returns.items()},
 })
@@ -151,5 +168,6 @@ for name, rets in (("FB", reward_returns), ("FB_goal", goal_returns), ("random",
         records += ev.return_records(name, "train", task, seed, r)
 common.write_json(f"metrics/fb_seed{seed}.json", {
     "seed": seed, "num_steps": CFG.num_steps, "train_seconds_this_call": round(train_seconds, 1),
-    "device": str(device), "iqm": table.drop(columns="value-map ρ").round(2).to_dict(),
-    "value_map_corr": {t: round(v, 4) for t, v in value_corr.items()}, "returns": records})
+    "device": str(device), "iqm": table.drop(columns=["value-map ρ", "ascent share"]).round(2).to_dict(),
+    "value_map_corr": {t: round(v, 4) for t, v in value_corr.items()},
+    "value_map_ascent": {t: round(v, 4) for t, v in value_ascent.items()}, "returns": records})

@@ -154,6 +154,44 @@ for s in SEEDS:
 oracle_table = pd.DataFrame(oracle_rows)
 oracle_table.round(1)
 
+# %% [markdown]
+# ## Δr against the task reward in Eq. 3
+#
+# CFB's z is the direction of e_r + e_Δ, with e_r = mean_k r_k B(s'_k) and e_Δ = mean_k Δr_k B(s'_k). The dense
+# reward is non-zero on a few percent of the labels while Δr is non-zero on all of them, so e_Δ can swamp e_r
+# and point z away from the task. `ratio` = ‖e_Δ‖ / ‖e_r‖ (above 1: Δr dominates) and cos(z_FB, z_CFB) say how
+# far Δr moves z; then CFB's return against `cfb.delta_r_scale` (r + scale · Δr; the paper's 1), with the
+# classifiers of each seed.
+
+# %%
+weight_rows = []
+for s in SEEDS:
+    for ctx in TEST:
+        weight_rows.append({"seed": s, "context": ctx.name, "task": ctx.task,
+                            **cfb_lib.delta_r_weight(models[s], LABELS[s], ctx.task, ENV, clfs[(ctx.name, s)])})
+delta_r_weight = pd.DataFrame(weight_rows)
+display_cols = ["context", "seed", "ratio", "cos_fb_cfb", "mean_r", "mean_delta_r"]
+delta_r_weight[display_cols].round(3)
+
+# %%
+scale_rows = []
+for s in SEEDS:
+    for ctx in TEST:
+        for scale in CFB.scale_ablation:
+            pol = cfb_lib.task_policy(models[s], LABELS[s], ctx.task, ENV, clfs[(ctx.name, s)], scale)
+            r = ev.evaluate(pol, ctx, ctx.task, EVAL.rollouts, EVAL.eval_seed, ENV.reward, ENV.dense_margin)
+            scale_rows += [{**rec, "delta_r_scale": scale} for rec in ev.return_records("CFB", ctx.name, ctx.task, s, r)]
+scale_returns = pd.DataFrame(scale_rows)
+fb_ref = returns[returns.method == "FB"].groupby("context")["return"].agg(ev.iqm)
+scale_table = scale_returns.groupby(["context", "delta_r_scale"])["return"].agg(ev.iqm).unstack("delta_r_scale")
+scale_table.insert(0, "FB (scale 0)", fb_ref.reindex(scale_table.index))
+scale_table.round(1)
+
+# %%
+common.write_json("metrics/cfb_delta_r_weight.json", {
+    "weights": delta_r_weight.to_dict("records"), "scale_returns": scale_rows, "scales": CFB.scale_ablation,
+    "iqm": {ctx: {str(k): float(v) for k, v in row.items()} for ctx, row in scale_table.iterrows()}})
+
 # %%
 common.write_json("metrics/cfb_returns.json", {"returns": records, "seeds": SEEDS, "rollouts": EVAL.rollouts})
 common.write_json("metrics/cfb_ablation.json", {"context": actx.name, "rows": ablation.to_dict("records"),

@@ -6,11 +6,22 @@ data:
   workers: 1
   rnd: {hidden: 1024, rnd_hidden: 1024, rnd_rep_dim: 512, batch_size: 1024, update_every: 2, seed_steps: 4000}
 seeds: [0, 1, 2, 3, 4]
+runtime: {threads: 0}    # every core for one big stage at a time
 fb:                      # Table 3 (batch 512, d = 100 and gamma = 0.99 for the maze, 1M updates)
   arch: {z_dim: 100, preprocessor_hidden_dim: 1024, preprocessor_hidden_layers: 2, preprocessor_output_dim: 512,
          f_hidden_dim: 1024, f_hidden_layers: 2, b_hidden_dim: 256, b_hidden_layers: 3, actor_hidden_dim: 1024,
-         actor_hidden_layers: 2}
+         actor_hidden_layers: 2, b_input: state}
   batch_size: 512
+  lr: 0.0001             # the paper's optimiser and targets, pinned here so that a default-profile change never reaches them
+  lr_f: null
+  lr_b: null
+  lr_actor: null
+  grad_clamp: null
+  init: default
+  target_heads: min
+  standardize_obs: false
+  discount: 0.99
+  tau: 0.01
   num_steps: 1000000
   log_every: 1000
   eval_every: 20000
@@ -22,6 +33,9 @@ td7:                     # Table 4
   enc_hidden: 256
   critic_hidden: 256
   actor_hidden: 256
+  batch_size: 256
+  lr: 0.0003
+  target_update_every: 250
   num_steps: 1000000
   log_every: 1000
   eval_every: 5000

@@ -209,3 +209,52 @@ def test_delta_r_check_on_hand_made_cases():
     assert np.isnan(delta_r_check(dr, np.zeros(20, bool))["share_lowest_decile"])
     with pytest.raises(ValueError, match="same length"):
         delta_r_check(dr, np.zeros(5, bool))
+
+
+class _Labels:
+    """The Dataset surface `delta_r_weight` uses: arrays and a reward per task."""
+
+    def __init__(self, batch):
+        self.observation, self.action, self.next_observation = batch["obs"], batch["actions"], batch["next_obs"]
+        self._r = batch["rewards"]
+
+    def rewards(self, task, reward, margin):
+        return self._r
+
+
+def test_delta_r_weight_on_hand_made_cases(batch):
+    from cfb_lib import evaluation as ev
+    from cfb_lib.fb import FBArch, FBModel
+
+    model = FBModel(FBArch(preprocessor_hidden_dim=8, preprocessor_output_dim=8, f_hidden_dim=8, b_hidden_dim=8,
+                           actor_hidden_dim=8, z_dim=D))
+    labels, env_cfg, r = _Labels(batch), ev.EnvConfig(), batch["rewards"]
+    out = cfb.delta_r_weight(model, labels, "reach_top_left", env_cfg, FixedDeltaR(np.zeros_like(r)))
+    assert out["ratio"] == 0.0 and out["cos_fb_cfb"] == pytest.approx(1.0) and out["mean_delta_r"] == 0.0
+    out = cfb.delta_r_weight(model, labels, "reach_top_left", env_cfg, FixedDeltaR(2 * r))  # same direction
+    assert out["ratio"] == pytest.approx(2.0, rel=1e-5) and out["cos_fb_cfb"] == pytest.approx(1.0, abs=1e-5)
+    out = cfb.delta_r_weight(model, labels, "reach_top_left", env_cfg, FixedDeltaR(-3 * r))  # flips z
+    assert out["ratio"] == pytest.approx(3.0, rel=1e-5) and out["cos_fb_cfb"] == pytest.approx(-1.0, abs=1e-5)
+    assert out["mean_r"] == pytest.approx(float(r.mean()), rel=1e-6)
+    # infer_z is the direction of the same embedding
+    e = model.reward_embedding(batch["next_obs"], r)
+    z = model.infer_z(batch["next_obs"], r)
+    assert torch.allclose(z, math.sqrt(D) * e / e.norm(), atol=1e-5)
+
+
+def test_actor_saturation_tells_a_corner_actor_from_a_graded_one():
+    class Const:
+        def __init__(self, a):
+            self.a = a
+
+        def act(self, obs, z):
+            return torch.full((len(obs), 2), self.a)
+
+    class Graded:
+        def act(self, obs, z):
+            return torch.as_tensor(obs[:, :2]) * 3.0  # |a| <= 0.87 on the arena
+
+    zs = [torch.zeros(D)] * 2
+    assert cfb.actor_saturation(Const(-1.0), zs) == 1.0
+    assert cfb.actor_saturation(Const(0.5), zs) == 0.0
+    assert cfb.actor_saturation(Graded(), zs) == 0.0

@@ -105,3 +105,24 @@ def test_value_map_correlation_on_maps_with_known_answers():
     assert ev.value_map_correlation(lambda o: np.zeros(len(o)), "train", "reach_top_left") == 0.0
     with pytest.raises(ValueError, match="NaN"):
         ev.value_map_correlation(lambda o: np.full(len(o), np.nan), "train", "reach_top_left")
+
+
+def test_value_map_ascent_finds_out_a_myopic_map():
+    xy_all, _ = ev.true_values("train", "reach_bottom_right")
+    xy, v = ev.true_values("train", "reach_bottom_right", region="detour")
+    assert 20 < len(xy) < len(xy_all)
+    # the top-left room (where episodes start) lies behind walls for the bottom-right target
+    assert np.any((xy[:, 0] < -0.1) & (xy[:, 1] > 0.1))
+    # its own room is open: no detour cell within 5 cm of the target
+    assert np.hypot(xy[:, 0] - 0.15, xy[:, 1] + 0.15).min() > 0.05
+    for task in ("reach_bottom_right", "reach_top_right"):
+        _, dist = planner.waypoint_field(envs.get_context("train"), task, cell=0.02)
+        exact = lambda o: -dist[envs.cells_of(o[:, :2], 0.02)]
+        tx, ty = envs.TARGETS[task]
+        straight = lambda o: -np.hypot(o[:, 0] - tx, o[:, 1] - ty)
+        assert ev.value_map_ascent(exact, "train", task) == 1.0
+        assert ev.value_map_ascent(exact, "train", task, region="all") == 1.0
+        assert ev.value_map_ascent(straight, "train", task) < 0.8  # runs into walls behind them
+        assert ev.value_map_ascent(lambda o: -exact(o), "train", task) < 0.1  # only dead ends go down
+    with pytest.raises(ValueError, match="region"):
+        ev.true_values("train", "reach_top_left", region="walls")

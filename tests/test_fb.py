@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -419,3 +421,56 @@ def test_position_only_backward_map_ignores_velocity():
     assert model.backward_map.net[0].in_features == 2
     with pytest.raises(ConfigError, match="b_input"):
         from_dict(FBArch, {"b_input": "velocity"}, "fb.arch")
+
+
+def test_benchmark_fused_heads_give_the_same_losses_and_gradients():
+    """The `fused_heads` variant of benchmarks/fb_update.py computes what ForwardMap.forward computes."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("fb_update", Path(__file__).resolve().parents[1] / "benchmarks/fb_update.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    cfg = FBConfig(arch=FBArch(preprocessor_hidden_dim=32, preprocessor_output_dim=16, f_hidden_dim=24,
+                               b_hidden_dim=16, actor_hidden_dim=16, z_dim=8), batch_size=16, device="cpu")
+    obs, act, nxt = torch.randn(16, 4) * 0.2, torch.rand(16, 2) * 2 - 1, torch.randn(16, 4) * 0.2
+    out = {}
+    for name, forward in (("eager", fb.ForwardMap.forward), ("fused", bench.fused_heads_forward)):
+        agent = fb.FBAgent(cfg)
+        original = fb.ForwardMap.forward
+        fb.ForwardMap.forward = forward
+        try:
+            losses = agent.update(obs, act, nxt, torch.Generator().manual_seed(3))
+        finally:
+            fb.ForwardMap.forward = original
+        out[name] = (losses, [p.grad.clone() for p in agent.model.parameters()])  # the step's gradients
+    torch.testing.assert_close(out["fused"][0], out["eager"][0], rtol=1e-5, atol=1e-6)
+    assert len(out["eager"][1]) == len(list(fb.FBModel(cfg.arch).parameters()))
+    for a, b in zip(out["fused"][1], out["eager"][1]):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
+
+
+def test_standardize_obs_trains_on_z_scores_and_the_model_keeps_them(tmp_path):
+    data = toy_data(400)
+    model = fb.train(tiny_cfg(standardize_obs=True, num_steps=10), data, tmp_path / "run", progress=False)
+    obs = data["observation"]
+    np.testing.assert_allclose(model.obs_loc.numpy(), obs.mean(0), atol=1e-6)
+    np.testing.assert_allclose(model.obs_scale.numpy(), obs.std(0, ddof=1), rtol=1e-4)
+    x, z = torch.as_tensor(obs[:5]), fb.sample_sphere(5, 8, torch.Generator().manual_seed(0))
+    with torch.no_grad():  # the public methods take raw observations and standardise them
+        assert torch.equal(model.act(x, z), model.actor((x - model.obs_loc) / model.obs_scale, z))
+        assert torch.equal(model.infer_z_goal(x[0]), model.backward_map(model.normalize(x[:1]))[0])
+    loaded = fb.load_model(tmp_path / "run" / "model.pt")
+    assert torch.equal(loaded.obs_scale, model.obs_scale) and torch.equal(loaded.act(x, z), model.act(x, z))
+    # the same training without standardisation keeps the identity
+    plain = fb.train(tiny_cfg(num_steps=10), data, tmp_path / "plain", progress=False)
+    assert torch.equal(plain.obs_loc, torch.zeros(4)) and torch.equal(plain.obs_scale, torch.ones(4))
+
+
+def test_model_files_without_the_standardisation_buffers_still_load(tmp_path):
+    model = FBModel(FBArch(**TINY_ARCH))
+    state = {k: v for k, v in model.state_dict().items() if not k.startswith("obs_")}
+    from cfb_lib.common import save_checkpoint
+    save_checkpoint(tmp_path / "old.pt", {"format": fb.MODEL_FORMAT, "arch": dataclasses.asdict(model.arch),
+                                          "state_dict": state})
+    loaded = fb.load_model(tmp_path / "old.pt")
+    assert torch.equal(loaded.obs_loc, torch.zeros(4)) and torch.equal(loaded.obs_scale, torch.ones(4))

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from cfb_lib import common, config, run_notebook
+from cfb_lib import common, compare, config, run_notebook
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -140,18 +140,6 @@ def test_executed_notebooks_carry_no_machine_paths(tmp_path):
         assert str(ROOT) not in committed.read_text(), committed
 
 
-TIMING_KEYS = ("seconds", "timing", "machine", "ms_per_update")
-"""metrics keys that hold wall times or the machine: they differ between any two runs"""
-
-
-def _without_timings(obj):
-    if isinstance(obj, dict):
-        return {k: _without_timings(v) for k, v in obj.items() if not any(t in k for t in TIMING_KEYS)}
-    if isinstance(obj, list):
-        return [_without_timings(v) for v in obj]
-    return obj
-
-
 @pytest.mark.slow
 def test_ray_sweep_gives_what_serial_dvc_repro_gives(smoke_repo):
     serial, _, twin, env = smoke_repo
@@ -164,7 +152,8 @@ def test_ray_sweep_gives_what_serial_dvc_repro_gives(smoke_repo):
     assert (twin / "results/table1.csv").read_bytes() == (serial / "results/table1.csv").read_bytes()
     for f in sorted((serial / "metrics").rglob("*.json")):
         mine = json.loads((twin / f.relative_to(serial)).read_text())
-        assert _without_timings(mine) == _without_timings(json.loads(f.read_text())), f.name
+        assert compare.without_timings(mine) == compare.without_timings(json.loads(f.read_text())), f.name
+    assert compare.main(["--run", str(twin), "--reference", str(serial)]) == 0  # the users' check agrees
     for f in sorted((serial / "metrics").rglob("*.csv")):
         assert (twin / f.relative_to(serial)).read_bytes() == f.read_bytes(), f.name
     status = subprocess.run([".venv/bin/dvc", "status"], cwd=twin, env=env, capture_output=True, text=True)

@@ -7,6 +7,7 @@ test_classifiers.)
 
 from __future__ import annotations
 
+import dataclasses
 import copy
 import os
 import shutil
@@ -129,6 +130,18 @@ def test_every_section_is_validated():
     p = params()
     del p["td7"]
     assert "no section 'td7'" in check_error(p)
+
+
+def test_exponent_floats_that_yaml_reads_as_strings_are_numbers():
+    p = config.merge(params(), yaml.safe_load("fb: {lr_b: 1e-6, lr: 3E-4}"))
+    assert p["fb"]["lr_b"] == "1e-6"  # PyYAML (YAML 1.1) leaves these as strings
+    check.check_params(p, ROOT)
+    from cfb_lib.fb import FBConfig
+    cfg = config.from_dict(FBConfig, p["fb"], "fb")
+    assert (cfg.lr_b, cfg.lr) == (1e-6, 3e-4)
+    for bad in ("1e", "e-6", "1e-6x", "nan"):
+        p["fb"]["lr_b"] = bad
+        assert "fb.lr_b: expected a number" in check_error(p), bad
 
 
 def test_check_stage_comes_first_and_keeps_dvc_status_clean():
@@ -359,3 +372,18 @@ def test_data_fingerprint_follows_content():
     assert common.data_fingerprint({"x": np.zeros(4, np.float32)}) != common.data_fingerprint({"x": np.zeros(4)})
     for nb in ("02_fb_pretraining.py", "05_td7_oracle.py"):  # the notebooks key their runs on it
         assert "data_fingerprint(" in (ROOT / "notebooks" / nb).read_text(), nb
+
+
+def test_the_paper_profile_keeps_the_papers_fb_and_td7_settings():
+    """Whatever the default profile changes, profiles/paper.yaml gives Tables 3 and 4 (the dataclass defaults)."""
+    from cfb_lib.fb import FBConfig
+    from cfb_lib.td7 import TD7Config
+
+    merged = config.merge(params(), config.load_yaml(ROOT / "profiles/paper.yaml"))
+    fb_cfg = config.from_dict(FBConfig, merged["fb"], "fb")
+    td7_cfg = config.from_dict(TD7Config, merged["td7"], "td7")
+    skip = {"log_every", "eval_every", "checkpoint_every", "device", "num_steps", "inference_labels"}
+    for cfg, ref in ((fb_cfg, FBConfig()), (td7_cfg, TD7Config())):
+        for f in dataclasses.fields(ref):
+            if f.name not in skip:
+                assert getattr(cfg, f.name) == getattr(ref, f.name), (type(ref).__name__, f.name)
