@@ -277,13 +277,17 @@ stages:
     deps:
       - notebooks/06_results.py
       - reports/params_check.txt
+      - cfb_lib/__init__.py
       - cfb_lib/common.py
       - cfb_lib/config.py
+      - cfb_lib/data.py
       - cfb_lib/envs.py
       - cfb_lib/evaluation.py
       - cfb_lib/planner.py
       - cfb_lib/plots.py
+      - cfb_lib/rnd.py
       - metrics/cfb_returns.json
+      - metrics/data.json
       - metrics/td7
     params:
       - env

@@ -7,8 +7,8 @@ which is what CFB builds on: it only changes the rewards fed to `FBModel.infer_z
 
 Architecture and hyper-parameters follow the CFB paper (Appendix B.2, Table 3); the defaults of `FBConfig` are
 the paper's values (the `paper` profile). Layer normalisation + Tanh after the first layer of every MLP, ReLU
-elsewhere. Details the paper leaves open follow the public FB implementations: a ReLU on the 512-d
-preprocessor embeddings, the online actor for the TD target actions, a straight-through clamp of the
+elsewhere. Details the paper leaves open follow the public FB implementations: orthogonal weights and zero
+biases at init, a ReLU on the 512-d preprocessor embeddings, the online actor for the TD target actions, a straight-through clamp of the
 smoothed actions, z mixing with B of the current (not next) batch states.
 
 Training is deterministic given `FBConfig.seed`: all sampling (batches, z, policy noise) draws from one
@@ -111,8 +111,8 @@ class FBConfig:
     """learning rate of the actor (None: lr; metamotivo's maze config: 1e-6)"""
     grad_clamp: float | None = None
     """clamp every gradient element of F, B and the actor to +-grad_clamp before Adam (None: off; zero-shot-rl: 1)"""
-    init: str = "default"
-    """weight init: 'default' (PyTorch's) or 'orthogonal' (orthogonal weights, zero biases, as controllable_agent)"""
+    init: str = "orthogonal"
+    """weight init: 'orthogonal' (orthogonal weights, zero biases: the public FB code's, which the paper leaves open) or 'default' (PyTorch's)"""
     target_heads: str = "min"
     """FB target from the two target F heads: 'min' (the paper's) or 'mean' (metamotivo; the actor still uses min)"""
     standardize_obs: bool = False

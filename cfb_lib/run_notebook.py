@@ -162,6 +162,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--kernel", default=os.environ.get("CFB_KERNEL", "cfb"), help="Jupyter kernel (default cfb)")
     ap.add_argument("--params-file", default="params.yaml")
     a = ap.parse_args(argv)
+    # Headless, every progress-bar refresh is a kernel message that papermill handles and saves; at tqdm's
+    # default 0.1 s this cost the executing process a third of a core beside a fast training loop.
+    os.environ.setdefault("TQDM_MININTERVAL", "10")
     try:
         run(a.notebook, a.output, a.sections, [tuple(p) for p in a.param], a.kernel, a.params_file)
     except (config.ConfigError, NotebookError) as e:

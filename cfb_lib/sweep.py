@@ -174,6 +174,8 @@ def sweep(root: str | os.PathLike = ".", address: str | None = None, dry_run: bo
         return {n: "listed" for n in order}
     import ray
 
+    # Ray starts its workers at nice 15, below any other work on the machine; the stages are the work here
+    os.environ.setdefault("RAY_worker_niceness", "0")
     ray.init(address=address or os.environ.get("RAY_ADDRESS"), include_dashboard=False, log_to_driver=False,
              num_cpus=None if (address or os.environ.get("RAY_ADDRESS")) else os.cpu_count())
     run_remote = ray.remote(_run_command)

@@ -28,7 +28,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 
-from cfb_lib import common, config, envs, evaluation as ev, planner, plots
+from cfb_lib import common, config, data, envs, evaluation as ev, planner, plots
 
 P = config.fill(env=env, contexts=contexts, evaluation=evaluation, seeds=seeds, train_tasks=train_tasks)
 ENV = config.from_dict(ev.EnvConfig, P["env"], "env")
@@ -114,14 +114,52 @@ poi = pd.DataFrame(poi)
 common.atomic_write_text("results/prob_improvement.csv", poi.round(4).to_csv(index=False))
 poi.round(3)
 
+# %% [markdown]
+# The issue's acceptance per test context, on returns rounded to 0.01 (as for P(CFB > FB)): the dense
+# reward's tails give "zero" returns such as 1e-60 against 1e-80, which must not count as CFB > FB.
+
 # %%
+def r01(x):
+    return round(float(x), 2)
+
+
 acc = {}
 for ctx, task in ROWS:
     if ctx == "train":
         continue
     g = table[(table.context == ctx) & (table.task == task)].set_index("method")
-    acc[ctx] = {"cfb_above_fb": bool(g.loc["CFB", "iqm"] > g.loc["FB", "iqm"]),
-                "cis_apart": bool(g.loc["CFB", "ci_low"] > g.loc["FB", "ci_high"]),
-                "oracle_at_or_above_cfb": bool(g.loc["TD7", "iqm"] >= g.loc["CFB", "iqm"])}
-common.write_json("metrics/results.json", {"acceptance": acc, "table": table.round(2).to_dict("records")})
+    acc[ctx] = {"cfb_above_fb": r01(g.loc["CFB", "iqm"]) > r01(g.loc["FB", "iqm"]),
+                "cis_apart": r01(g.loc["CFB", "ci_low"]) > r01(g.loc["FB", "ci_high"]),
+                "oracle_at_or_above_cfb": r01(g.loc["TD7", "iqm"]) >= r01(g.loc["CFB", "iqm"])}
 pd.DataFrame(acc).T
+
+# %% [markdown]
+# ## The TD7 oracle against the planner, and whether it converged
+#
+# Per cell: TD7's IQM over the planner's (the TD7 issue asks for ≥ 0.8 wherever the context's dataset holds
+# transitions in the target's room; `room_share` of `metrics/data.json`), and the periodic evaluations of
+# the last quarter of training (`metrics/td7/seed<s>_curves.csv`, mean over seeds): their range and the
+# change from the first to the last of them. A flat last quarter is what "trained until convergence" can
+# mean at this budget.
+
+# %%
+rooms = common.read_json("metrics/data.json")["room_share"]
+curves = pd.concat([pd.read_csv(f"metrics/td7/seed{s}_curves.csv").assign(seed=s) for s in SEEDS])
+curves = curves.dropna(subset=["return"])
+td7_rows = []
+for ctx, task in ROWS:
+    g = table[(table.context == ctx) & (table.task == task)].set_index("method")
+    c = curves[(curves.context == ctx) & (curves.task == task)].groupby("step")["return"].mean()
+    last = c[c.index >= 0.75 * c.index.max()] if len(c) else c
+    share = rooms.get(ctx, {}).get(data.target_room(task))
+    td7_rows.append({"context": ctx, "task": task, "target_room_share": share,
+                     "td7_iqm": g.loc["TD7", "iqm"], "planner_iqm": g.loc["planner", "iqm"],
+                     "ratio": g.loc["TD7", "iqm"] / max(g.loc["planner", "iqm"], 1e-9),
+                     "meets_0.8": bool(g.loc["TD7", "iqm"] >= 0.8 * g.loc["planner", "iqm"]),
+                     "last_quarter_evals": len(last),
+                     "last_quarter_range": float(last.max() - last.min()) if len(last) else float("nan"),
+                     "last_quarter_change": float(last.iloc[-1] - last.iloc[0]) if len(last) else float("nan")})
+td7_check = pd.DataFrame(td7_rows)
+common.write_json("metrics/results.json", {"acceptance": acc, "table": table.round(2).to_dict("records"),
+                                           "td7_oracle": td7_check.round(3).to_dict("records")})
+td7_check.round(2)

@@ -127,18 +127,22 @@ for j, ctx in enumerate(TEST):
            ylabel="IQM return" if j == 0 else None)
     ax.legend(fontsize=7, loc="upper left")
     k = check[check.context == ctx.name].groupby("size")[["auc", "share_lowest_decile"]].mean()
-    ax2.plot(k.index, k.auc, "s-", color="#16a085", label="AUC of −Δr (chance 0.5)")
+    ax2.plot(k.index, k.auc, "s-", color="#16a085", label="AUC: impossible labels get lower Δr (chance 0.5)")
     ax2.plot(k.index, k.share_lowest_decile, "^-", color="#c0392b", label="impossible in lowest decile (chance 0.1)")
     ax2.axhline(0.5, color="#16a085", lw=0.6, ls=":")
     ax2.axhline(0.1, color="#c0392b", lw=0.6, ls=":")
     ax2.set(xscale="log", ylim=(0, 1), xlabel="|d_c| (test-context transitions)",
             ylabel="Δr check" if j == 0 else None)
     ax2.legend(fontsize=6.5, loc="upper left")
+    sizes = sorted(returns[returns.context == ctx.name]["size"].unique())
+    ax2.set_xticks(sizes, [f"{n / 1000:g}k" for n in sizes])
+    ax2.minorticks_off()
 fig.tight_layout()
 plots.savefig(fig, "cfb_dataset_size")
 plt.show()
 
 # %%
 common.write_json("metrics/cfb_dataset_size.json", {
-    "sizes": CFB.dataset_sizes, "seeds": SEEDS, "rollouts": EVAL.rollouts, "summary": summary.to_dict("records"),
+    "sizes": CFB.dataset_sizes, "seeds": SEEDS, "rollouts": EVAL.rollouts,
+    "summary": summary.astype(object).where(summary.notna(), None).to_dict("records"),  # size: null for references
     "delta_r_check": check.to_dict("records"), "returns": records})

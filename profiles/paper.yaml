@@ -17,7 +17,7 @@ fb:                      # Table 3 (batch 512, d = 100 and gamma = 0.99 for the 
   lr_b: null
   lr_actor: null
   grad_clamp: null
-  init: default
+  init: orthogonal       # the public FB code's init (the paper leaves it open)
   target_heads: min
   standardize_obs: false
   discount: 0.99

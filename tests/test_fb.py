@@ -399,7 +399,7 @@ def test_orthogonal_init_gives_orthogonal_weights_and_zero_biases():
         gram = w @ w.T if w.shape[0] <= w.shape[1] else w.T @ w
         torch.testing.assert_close(gram, torch.eye(gram.shape[0]), atol=1e-5, rtol=0)
         assert m.bias.abs().max() == 0
-    default = fb.FBAgent(tiny_cfg())
+    default = fb.FBAgent(tiny_cfg(init="default"))
     assert any(m.bias.abs().max() > 0 for m in default.model.modules() if isinstance(m, nn.Linear))
 
 
