@@ -16,13 +16,14 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_items_come_from_dvc_yaml_in_dependency_order():
     items = sweep.load_items(ROOT)
     seeds = yaml.safe_load((ROOT / "params.yaml").read_text())["seeds"]
-    assert set(items) == {"check", "data", "cfb", "results", *(f"{s}@{i}" for s in ("fb", "classifiers", "td7")
-                                                             for i in seeds)}
+    assert set(items) == {"check", "data", "cfb", "dataset_size", "results",
+                          *(f"{s}@{i}" for s in ("fb", "classifiers", "td7") for i in seeds)}
     stages = yaml.safe_load((ROOT / "dvc.yaml").read_text())["stages"]
     assert items["check"].cmd == stages["check"]["cmd"]  # the same command DVC runs
     assert items["fb@0"].cmd == stages["fb"]["do"]["cmd"].replace("${item}", "0")
     assert set(items["fb@0"].after) == {"check", "data"}
     assert {"fb@0", "classifiers@0"} <= set(items["cfb"].after) and "td7@0" in items["results"].after
+    assert {"fb@0", "td7@0"} <= set(items["dataset_size"].after)
     order = sweep.topological(items)
     for n, it in items.items():
         assert all(order.index(m) < order.index(n) for m in it.after)
