@@ -64,6 +64,12 @@ def _model_device(model: Any) -> torch.device:
     return torch.device("cpu")
 
 
+def delta_r_values(classifier: DeltaRClassifier, obs: Any, actions: Any, next_obs: Any) -> np.ndarray:
+    """Δr(s, a, s') of n transitions as a numpy array [n], whatever the classifier returns."""
+    dr = classifier.delta_r(obs, actions, next_obs)
+    return (dr.detach().cpu().numpy() if isinstance(dr, torch.Tensor) else np.asarray(dr)).reshape(-1)
+
+
 def infer_task(model: TaskInferenceModel, next_obs: np.ndarray, rewards: np.ndarray, *,
                classifier: DeltaRClassifier | None = None, obs: np.ndarray | None = None,
                actions: np.ndarray | None = None, delta_r_scale: float = 1.0) -> tuple[torch.Tensor, np.ndarray]:
@@ -91,9 +97,7 @@ def infer_task(model: TaskInferenceModel, next_obs: np.ndarray, rewards: np.ndar
         a = np.asarray(actions, dtype=np.float32)
         if len(s) != len(r) or len(a) != len(r):
             raise ValueError(f"obs ({len(s)}), actions ({len(a)}) and rewards ({len(r)}) need the same K")
-        dr = classifier.delta_r(s, a, s2)
-        dr = dr.detach().cpu().numpy() if isinstance(dr, torch.Tensor) else np.asarray(dr)
-        used = relabel(r, dr.reshape(-1), delta_r_scale)
+        used = relabel(r, delta_r_values(classifier, s, a, s2), delta_r_scale)
     device = _model_device(model)
     with torch.no_grad():
         z = model.infer_z(torch.as_tensor(s2, device=device), torch.as_tensor(used, device=device))
@@ -166,8 +170,7 @@ def delta_r_weight(model, labels: "Dataset", task: str, env_cfg, classifier) -> 
     and the mean of r and Δr over the labels. `model` needs `reward_embedding`.
     """
     r = labels.rewards(task, env_cfg.reward, env_cfg.dense_margin).astype(np.float32)  # [K]
-    dr = classifier.delta_r(labels.observation, labels.action, labels.next_observation)
-    dr = (dr.detach().cpu().numpy() if isinstance(dr, torch.Tensor) else np.asarray(dr)).reshape(-1)  # [K]
+    dr = delta_r_values(classifier, labels.observation, labels.action, labels.next_observation)  # [K]
     e_r = model.reward_embedding(labels.next_observation, r)  # [d]
     e_d = model.reward_embedding(labels.next_observation, dr.astype(np.float32))  # [d]
     cos = torch.nn.functional.cosine_similarity(e_r, e_r + e_d, dim=0)

@@ -183,6 +183,24 @@ DETOUR_FACTOR = 1.2
 """a cell is a detour cell when its free path to the target is longer than this times the straight line"""
 
 
+def _value_grid(context: envs.Context, task: str, cell: float, region: str):
+    """The planner's free-path grid: X, Y [ny, nx] cell centres, dist [ny, nx] free path (m), ok (reachable,
+    finite path) and sel (ok, restricted to `region`)."""
+    from cfb_lib import planner
+
+    if region not in ("all", "detour"):
+        raise ValueError(f"region must be 'all' or 'detour', got {region!r}")
+    xs, ys = envs.grid_centers(cell)
+    X, Y = np.meshgrid(xs, ys)
+    _, dist = planner.waypoint_field(context, task, cell=cell)
+    ok = envs.reachable_mask(context, cell) & np.isfinite(dist)
+    sel = ok
+    if region == "detour":
+        tx, ty = envs.TARGETS[envs.check_task(task)]
+        sel = ok & (dist > DETOUR_FACTOR * np.hypot(X - tx, Y - ty) + cell)
+    return X, Y, dist, ok, sel
+
+
 def true_values(context: str | envs.Context, task: str, cell: float = 0.02, discount: float = 0.99,
                 region: str = "all") -> tuple[np.ndarray, np.ndarray]:
     """(positions [m, 2], gamma^(steps to the target) [m]) on the reachable grid cells of `context`.
@@ -191,19 +209,8 @@ def true_values(context: str | envs.Context, task: str, cell: float = 0.02, disc
     time to the target, so these values are an optimistic but correctly ranked value map. region='detour'
     keeps only the cells whose free path exceeds DETOUR_FACTOR x the straight line (a wall is in the way).
     """
-    from cfb_lib import planner
-
-    if region not in ("all", "detour"):
-        raise ValueError(f"region must be 'all' or 'detour', got {region!r}")
-    ctx = envs.get_context(context)
-    xs, ys = envs.grid_centers(cell)
-    X, Y = np.meshgrid(xs, ys)
-    _, dist = planner.waypoint_field(ctx, task, cell=cell)
-    ok = envs.reachable_mask(ctx, cell) & np.isfinite(dist)
-    if region == "detour":
-        tx, ty = envs.TARGETS[envs.check_task(task)]
-        ok &= dist > DETOUR_FACTOR * np.hypot(X - tx, Y - ty) + cell
-    return np.stack([X[ok], Y[ok]], -1), discount ** (dist[ok] / TOP_SPEED)
+    X, Y, dist, _, sel = _value_grid(envs.get_context(context), task, cell, region)
+    return np.stack([X[sel], Y[sel]], -1), discount ** (dist[sel] / TOP_SPEED)
 
 
 def value_map_correlation(value_fn: Callable[[np.ndarray], np.ndarray], context: str | envs.Context, task: str,
@@ -225,7 +232,6 @@ def value_map_correlation(value_fn: Callable[[np.ndarray], np.ndarray], context:
     return float(spearmanr(est, v).statistic)
 
 
-
 def value_map_ascent(value_fn: Callable[[np.ndarray], np.ndarray], context: str | envs.Context, task: str,
                      cell: float = 0.02, region: str = "detour") -> float:
     """Share of grid cells where greedy ascent on the learnt value map goes the right way round the walls.
@@ -235,23 +241,16 @@ def value_map_ascent(value_fn: Callable[[np.ndarray], np.ndarray], context: str 
     target along the planner's free path. The true map scores 1; a myopic "closer is better" map fails
     where the straight line runs into a wall. `value_fn(obs [m, 4]) -> [m]`.
     """
-    from cfb_lib import planner
-
-    ctx = envs.get_context(context)
-    xy, _ = true_values(ctx, task, cell, region=region)
-    if len(xy) == 0:
+    X, Y, dist, ok, sel = _value_grid(envs.get_context(context), task, cell, region)
+    if not sel.any():
         return float("nan")
-    _, dist = planner.waypoint_field(ctx, task, cell=cell)  # [ny, nx] free path length (m)
-    ok = envs.reachable_mask(ctx, cell) & np.isfinite(dist)
-    xs, ys = envs.grid_centers(cell)
-    X, Y = np.meshgrid(xs, ys)
     grid_obs = np.stack([X[ok], Y[ok], np.zeros(ok.sum()), np.zeros(ok.sum())], -1).astype(np.float32)  # [m, 4]
     est = np.asarray(value_fn(grid_obs), dtype=np.float64).reshape(-1)
     if not np.isfinite(est).all():
         raise ValueError("value_map_ascent: the value map holds NaN or inf")
     V = np.full(ok.shape, -np.inf)
     V[ok] = est
-    iy, ix = envs.cells_of(xy, cell)
+    iy, ix = np.nonzero(sel)
     right = counted = 0
     for y, x in zip(iy, ix):
         best, best_d, closer = -np.inf, np.inf, False
