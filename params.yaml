@@ -83,6 +83,8 @@ fb:                      # Forward-Backward (paper: Table 3 = profiles/paper.yam
   lr_f: null             # per-network learning rates (null: lr)
   lr_b: null
   lr_actor: null
+  lr_decay_steps: 0      # cosine decay of every lr over this many updates, then held (0: constant, the paper's; docs/fb_study.md trial 8)
+  lr_decay_to: 0.1       # lr multiplier reached at lr_decay_steps
   grad_clamp: null       # clamp each gradient element to +-grad_clamp (null: off)
   init: orthogonal       # default (PyTorch) | orthogonal (orthogonal weights, zero biases, as the public FB code)
   target_heads: min      # FB target over the two F heads: min (the paper) | mean

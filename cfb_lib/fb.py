@@ -109,6 +109,10 @@ class FBConfig:
     """learning rate of B (None: lr; metamotivo's maze config: 1e-6)"""
     lr_actor: float | None = None
     """learning rate of the actor (None: lr; metamotivo's maze config: 1e-6)"""
+    lr_decay_steps: int = 0
+    """cosine decay of every learning rate over this many updates, then held (0: constant lr, the paper's)"""
+    lr_decay_to: float = 0.1
+    """learning-rate multiplier reached at lr_decay_steps (with lr_decay_steps > 0)"""
     grad_clamp: float | None = None
     """clamp every gradient element of F, B and the actor to +-grad_clamp before Adam (None: off; zero-shot-rl: 1)"""
     init: str = "orthogonal"
@@ -156,6 +160,8 @@ class FBConfig:
             v = getattr(self, name)
             if v is not None or name == "lr":
                 _require(v > 0 and math.isfinite(v), name, "must be a positive number", v)
+        _require(self.lr_decay_steps >= 0, "lr_decay_steps", "must be >= 0 (0: constant lr)", self.lr_decay_steps)
+        _require(0.0 <= self.lr_decay_to <= 1.0, "lr_decay_to", "must be in [0, 1]", self.lr_decay_to)
         _require(self.init in ("default", "orthogonal"), "init", "must be 'default' or 'orthogonal'", self.init)
         _require(self.target_heads in ("min", "mean"), "target_heads", "must be 'min' or 'mean'", self.target_heads)
         _require(self.batch_size >= 2, "batch_size", "must be >= 2 (the FB loss uses off-diagonal pairs)", self.batch_size)
@@ -429,6 +435,19 @@ class FBAgent:
         self.actor_opt = torch.optim.Adam(self.model.actor.parameters(), lr=cfg.lr_actor or cfg.lr, fused=fused)
         self._online = fb_params
         self._target = [*self.target_forward.parameters(), *self.target_backward.parameters()]
+        self._base_lrs = [g["lr"] for opt in (self.fb_opt, self.actor_opt) for g in opt.param_groups]
+
+    def set_lr(self, step: int) -> None:
+        """Learning rates for the update after `step` updates: cosine from lr to lr * lr_decay_to over
+        lr_decay_steps updates, then held. A function of the step only, so a resumed run is exact."""
+        cfg = self.cfg
+        if cfg.lr_decay_steps <= 0:
+            return
+        t = min(step, cfg.lr_decay_steps) / cfg.lr_decay_steps
+        factor = cfg.lr_decay_to + (1.0 - cfg.lr_decay_to) * 0.5 * (1.0 + math.cos(math.pi * t))
+        groups = [g for opt in (self.fb_opt, self.actor_opt) for g in opt.param_groups]
+        for g, base in zip(groups, self._base_lrs):
+            g["lr"] = base * factor
 
     def _autocast(self):
         if not self.cfg.bf16:
@@ -630,6 +649,7 @@ def train(cfg: FBConfig, data: dict[str, np.ndarray], out_dir, *, eval_fn: Calla
     try:
         while step < end:
             idx = torch.randint(n_data, (cfg.batch_size,), generator=gen, device=device)  # [batch]
+            agent.set_lr(step)
             losses = agent.update(ds["observation"][idx], ds["action"][idx], ds["next_observation"][idx], gen)
             step += 1
             new_bad = ~torch.isfinite(losses) & (bad_step < 0)

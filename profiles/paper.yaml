@@ -16,6 +16,8 @@ fb:                      # Table 3 (batch 512, d = 100 and gamma = 0.99 for the 
   lr_f: null
   lr_b: null
   lr_actor: null
+  lr_decay_steps: 0
+  lr_decay_to: 0.1
   grad_clamp: null
   init: orthogonal       # the public FB code's init (the paper leaves it open)
   target_heads: min

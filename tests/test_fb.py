@@ -380,6 +380,37 @@ def test_per_network_learning_rates_reach_the_optimisers():
     assert db <= 1.1e-6 < 0.5e-4 < df  # Adam's first step moves each weight by about its lr (float32 rounding)
 
 
+def test_cosine_lr_decay_values_and_hold():
+    agent = fb.FBAgent(tiny_cfg(lr=1e-3, lr_b=1e-5, lr_decay_steps=100, lr_decay_to=0.1))
+    lrs = lambda: [g["lr"] for opt in (agent.fb_opt, agent.actor_opt) for g in opt.param_groups]  # noqa: E731
+    agent.set_lr(0)
+    assert lrs() == pytest.approx([1e-3, 1e-5, 1e-3])
+    agent.set_lr(50)  # half way: 0.1 + 0.9 * 0.5 = 0.55
+    assert lrs() == pytest.approx([0.55e-3, 0.55e-5, 0.55e-3])
+    agent.set_lr(100)
+    assert lrs() == pytest.approx([1e-4, 1e-6, 1e-4])
+    agent.set_lr(10_000)  # held after the decay
+    assert lrs() == pytest.approx([1e-4, 1e-6, 1e-4])
+    const = fb.FBAgent(tiny_cfg(lr=1e-3))
+    const.set_lr(10_000)
+    assert [g["lr"] for g in const.actor_opt.param_groups] == [1e-3]
+    with pytest.raises(ConfigError, match="lr_decay_to"):
+        from_dict(FBConfig, {"lr_decay_to": 1.5}, "fb")
+
+
+def test_resume_with_lr_decay_is_exact(tmp_path):
+    data = toy_data()
+    cfg = tiny_cfg(lr=1e-3, lr_decay_steps=25)
+    a = fb.train(cfg, data, tmp_path / "a", progress=False)
+    fb.train(cfg, data, tmp_path / "b", progress=False, stop_after=10)
+    b = fb.train(cfg, data, tmp_path / "b", progress=False)
+    for (k, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items()):
+        assert torch.equal(x, y), k
+    # the decay changes the run
+    c = fb.train(tiny_cfg(lr=1e-3), data, tmp_path / "c", progress=False)
+    assert not all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), c.state_dict().values()))
+
+
 def test_gradient_clamp_bounds_every_element():
     agent = fb.FBAgent(tiny_cfg(grad_clamp=1e-3, lr=1.0))  # lr 1: the step shows the clamped gradient
     before = [p.detach().clone() for p in agent.model.forward_map.parameters()]

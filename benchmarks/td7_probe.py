@@ -1,0 +1,85 @@
+"""One trial of the TD7 study (docs/td7_study.md): one offline TD7 oracle with some `td7` settings changed.
+
+    python benchmarks/td7_probe.py --context train --task reach_top_left --steps 16000 \
+        --set target_update_every=100 --out logs/td7_study/i100_train_tl.json
+
+The default profile's `td7` section with each `--set key=value` applied (values read as YAML), trained from
+scratch in a temporary folder on data/datasets/<context>.npz labelled with the task's reward, exactly as
+the TD7 notebook does for one (context, task). Every `--eval-every` updates: the mean return over
+`evaluation.curve_rollouts` episodes on the notebook's curve spawns; at the end the IQM over
+`evaluation.rollouts` episodes on the evaluation spawns. Writes one JSON record: the settings, ms per update
+(evaluations excluded), the evaluations, the final IQM and the CPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+
+import numpy as np
+import torch
+import yaml
+
+from cfb_lib import common, config, data, envs, evaluation as ev
+from cfb_lib import td7 as td7_lib
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--context", default="train")
+    ap.add_argument("--task", default=None, help="default: the context's own task")
+    ap.add_argument("--steps", type=int, default=16000)
+    ap.add_argument("--eval-every", type=int, default=2000)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a td7 setting to change")
+    ap.add_argument("--out", required=True)
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+    P = config.fill(env=None, td7=None, evaluation=None, contexts=None)
+    section = dict(P["td7"])
+    for kv in a.set:
+        key, _, value = kv.partition("=")
+        section[key] = yaml.safe_load(value)
+    env = config.from_dict(ev.EnvConfig, P["env"], "env")
+    evc = config.from_dict(ev.EvalConfig, P["evaluation"], "evaluation")
+    cfg = config.from_dict(td7_lib.TD7Config, {**section, "seed": a.seed, "num_steps": a.steps,
+                                               "eval_every": a.eval_every, "checkpoint_every": a.steps,
+                                               "device": "cpu"}, "td7")
+    contexts = envs.load_contexts({"contexts": P["contexts"]})
+    if a.context not in contexts:
+        raise SystemExit(f"unknown context {a.context!r}; known: {sorted(contexts)}")
+    task = a.task or contexts[a.context].task
+    if task is None:
+        raise SystemExit(f"context {a.context!r} has no task of its own: pass --task")
+    ds = data.load_dataset(f"data/datasets/{a.context}.npz")
+    arrays = {k: ds.arrays()[k] for k in ("observation", "action", "next_observation")}
+    arrays["reward"] = ds.rewards(task, env.reward, env.dense_margin)
+    evals, eval_seconds = [], [0.0]
+
+    def eval_fn(agent, step):
+        t0 = time.perf_counter()
+        r = ev.evaluate(td7_lib.make_policy(agent), contexts[a.context], task, evc.curve_rollouts,
+                        evc.eval_seed + 1_000_000, env.reward, env.dense_margin)
+        evals.append({"step": step, "return": round(float(np.mean(r)), 1)})
+        print(evals[-1], flush=True)
+        eval_seconds[0] += time.perf_counter() - t0
+        return {"return": float(np.mean(r))}
+
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        agent = td7_lib.train(cfg, arrays, tmp, eval_fn=eval_fn, progress=False)
+    seconds = time.perf_counter() - t0
+    final = ev.evaluate(td7_lib.make_policy(agent), contexts[a.context], task, evc.rollouts, evc.eval_seed,
+                        env.reward, env.dense_margin)
+    record = {"context": a.context, "task": task, "set": a.set, "steps": a.steps, "seed": a.seed,
+              "threads": a.threads, "ms_per_update": round(1e3 * (seconds - eval_seconds[0]) / a.steps, 1),
+              "wall_seconds": round(seconds, 1), "evaluations": evals, "final_iqm": round(float(ev.iqm(final)), 1),
+              **data.machine_info()}
+    print(record, flush=True)
+    common.write_json(a.out, record)
+
+
+if __name__ == "__main__":
+    main()
