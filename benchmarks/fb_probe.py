@@ -6,7 +6,8 @@
 The default profile's `fb` section with each `--set key=value` applied (dotted keys reach `arch`, e.g.
 `arch.b_input=position`; values are read as YAML), trained from scratch in a temporary folder. Every
 `--eval-every` updates: the mean train-context return per task over `evaluation.curve_rollouts` episodes
-and the value-map Spearman ρ per task (`cfb.train_context_eval`, what the FB notebook logs). Writes one JSON
+and the value-map Spearman ρ per task (`cfb.train_context_eval`, what the FB notebook logs), with the
+mean FB, orthonormality and actor losses of the log interval that ends there. Writes one JSON
 record: the settings, ms per update (evaluations excluded), the evaluations and the CPU.
 """
 
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import csv
 import tempfile
 import time
 
@@ -33,6 +35,10 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="an fb setting to change")
     ap.add_argument("--out", required=True)
+    ap.add_argument("--stage-run", action="store_true",
+                    help="train in the checkpoint folder the FB stage would use with these settings (the stage's "
+                         "own config: its num_steps, evaluations and checkpoints), stopping after --steps updates; "
+                         "a later `dvc repro` with the same settings in params.yaml resumes it (a run in pieces)")
     ap.add_argument("--constant-actions", action="store_true",
                     help="instead of training: the returns of the 9 constant actions {-1, 0, 1}^2 on the same "
                          "evaluation spawns, to recognise an actor collapsed onto a corner of the action box")
@@ -62,10 +68,21 @@ def main() -> None:
         node[last] = yaml.safe_load(value)
     env = config.from_dict(ev.EnvConfig, P["env"], "env")
     evc = config.from_dict(ev.EvalConfig, P["evaluation"], "evaluation")
+    train = data.load_dataset("data/datasets/train.npz")
+    if a.stage_run:  # exactly the FB notebook's config, folder and evaluation (notebooks/02_fb_pretraining.py)
+        cfg = config.from_dict(fb_lib.FBConfig, {**fb_section, "seed": a.seed}, "fb")
+        run_dir = common.run_dir("data/checkpoints", f"fb_seed{a.seed}", config.to_dict(cfg),
+                                 fb_lib.data_fingerprint(train.arrays()))
+        labels = cfb.inference_labels(train, cfg.inference_labels, a.seed)
+        print(f"training in {run_dir} up to {min(a.steps, cfg.num_steps)} of {cfg.num_steps} updates", flush=True)
+        fb_lib.train(cfg, train.arrays(), run_dir, progress=False, stop_after=min(a.steps, cfg.num_steps),
+                     eval_fn=lambda model, step: cfb.train_context_eval(model, labels, env, evc.curve_rollouts,
+                                                                        evc.eval_seed + 1_000_000, cfg.discount))
+        print(open(run_dir / "curve.csv").read(), flush=True)
+        return
     cfg = config.from_dict(fb_lib.FBConfig, {**fb_section, "seed": a.seed, "num_steps": a.steps,
                                              "eval_every": a.eval_every, "checkpoint_every": 0,
                                              "device": "cpu"}, "fb")
-    train = data.load_dataset("data/datasets/train.npz")
     labels = cfb.inference_labels(train, cfg.inference_labels, a.seed)
     evals, eval_seconds = [], [0.0]
 
@@ -80,7 +97,12 @@ def main() -> None:
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         fb_lib.train(cfg, train.arrays(), tmp, eval_fn=eval_fn, progress=False)
-    seconds = time.perf_counter() - t0
+        seconds = time.perf_counter() - t0
+        with open(f"{tmp}/curve.csv") as f:  # the mean losses of the log interval that ends at each evaluation
+            losses = {int(r["step"]): r for r in csv.DictReader(f)}
+    for e in evals:
+        row = losses.get(e["step"], {})
+        e.update({k: round(float(row[k]), 2) for k in fb_lib.LOSS_NAMES if row.get(k)})
     common.write_json(a.out, {"set": a.set, "steps": a.steps, "seed": a.seed, "threads": a.threads,
                               "ms_per_update": round(1e3 * (seconds - eval_seconds[0]) / a.steps, 1),
                               "wall_seconds": round(seconds, 1), "evaluations": evals,
