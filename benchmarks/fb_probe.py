@@ -34,7 +34,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="an fb setting to change")
-    ap.add_argument("--out", required=True)
+    ap.add_argument("--out", help="the JSON record (not with --stage-run, whose record is the checkpoint folder's curve.csv)")
     ap.add_argument("--stage-run", action="store_true",
                     help="train in the checkpoint folder the FB stage would use with these settings (the stage's "
                          "own config: its num_steps, evaluations and checkpoints), stopping after --steps updates; "
@@ -43,6 +43,8 @@ def main() -> None:
                     help="instead of training: the returns of the 9 constant actions {-1, 0, 1}^2 on the same "
                          "evaluation spawns, to recognise an actor collapsed onto a corner of the action box")
     a = ap.parse_args()
+    if not a.stage_run and not a.out:
+        ap.error("--out is required (except with --stage-run)")
     torch.set_num_threads(a.threads)
     P = config.fill(env=None, fb=None, evaluation=None)
     if a.constant_actions:
