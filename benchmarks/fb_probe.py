@@ -71,16 +71,24 @@ def main() -> None:
     env = config.from_dict(ev.EnvConfig, P["env"], "env")
     evc = config.from_dict(ev.EvalConfig, P["evaluation"], "evaluation")
     train = data.load_dataset("data/datasets/train.npz")
-    if a.stage_run:  # exactly the FB notebook's config, folder and evaluation (notebooks/02_fb_pretraining.py)
+
+    def curve_eval(model, labels, discount):  # the FB notebook's learning-curve evaluation
+        return cfb.train_context_eval(model, labels, env, evc.curve_rollouts, evc.eval_seed + 1_000_000, discount)
+
+    if a.stage_run:  # the FB notebook's config, folder and evaluations (notebooks/02_fb_pretraining.py)
         cfg = config.from_dict(fb_lib.FBConfig, {**fb_section, "seed": a.seed}, "fb")
         run_dir = common.run_dir("data/checkpoints", f"fb_seed{a.seed}", config.to_dict(cfg),
                                  fb_lib.data_fingerprint(train.arrays()))
         labels = cfb.inference_labels(train, cfg.inference_labels, a.seed)
         print(f"training in {run_dir} up to {min(a.steps, cfg.num_steps)} of {cfg.num_steps} updates", flush=True)
-        fb_lib.train(cfg, train.arrays(), run_dir, progress=False, stop_after=min(a.steps, cfg.num_steps),
-                     eval_fn=lambda model, step: cfb.train_context_eval(model, labels, env, evc.curve_rollouts,
-                                                                        evc.eval_seed + 1_000_000, cfg.discount))
+        model = fb_lib.train(cfg, train.arrays(), run_dir, progress=False, stop_after=min(a.steps, cfg.num_steps),
+                             eval_fn=lambda model, step: curve_eval(model, labels, cfg.discount))
         print(open(run_dir / "curve.csv").read(), flush=True)
+        if a.steps >= cfg.num_steps:  # finished: the notebook's final evaluation (reward-inferred z, Eq. 3)
+            rz = {t: cfb.task_z(model, labels, t, env) for t in envs.TASKS}
+            rets = ev.evaluate_tasks(lambda t: fb_lib.make_policy(model, rz[t]), "train", envs.TASKS,
+                                     evc.rollouts, evc.eval_seed, env)
+            print("final IQM:", {t: round(ev.iqm(np.asarray(r)), 1) for t, r in rets.items()}, flush=True)
         return
     cfg = config.from_dict(fb_lib.FBConfig, {**fb_section, "seed": a.seed, "num_steps": a.steps,
                                              "eval_every": a.eval_every, "checkpoint_every": 0,
@@ -90,7 +98,7 @@ def main() -> None:
 
     def eval_fn(model, step):
         t0 = time.perf_counter()
-        out = cfb.train_context_eval(model, labels, env, evc.curve_rollouts, evc.eval_seed + 1_000_000, cfg.discount)
+        out = curve_eval(model, labels, cfg.discount)
         evals.append({"step": step, **{k: round(v, 4) for k, v in out.items()}})
         print(evals[-1], flush=True)
         eval_seconds[0] += time.perf_counter() - t0

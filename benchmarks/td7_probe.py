@@ -54,7 +54,7 @@ def main() -> None:
     if task is None:
         raise SystemExit(f"context {a.context!r} has no task of its own: pass --task")
     ds = data.load_dataset(f"data/datasets/{a.context}.npz")
-    arrays = {k: ds.arrays()[k] for k in ("observation", "action", "next_observation")}
+    arrays = {k: v for k, v in ds.arrays().items() if k in ("observation", "action", "next_observation")}
     arrays["reward"] = ds.rewards(task, env.reward, env.dense_margin)
     evals, eval_seconds = [], [0.0]
 

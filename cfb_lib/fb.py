@@ -445,6 +445,7 @@ class FBAgent:
             return
         t = min(step, cfg.lr_decay_steps) / cfg.lr_decay_steps
         factor = cfg.lr_decay_to + (1.0 - cfg.lr_decay_to) * 0.5 * (1.0 + math.cos(math.pi * t))
+        # param_groups are read anew each call: Optimizer.load_state_dict (resume) replaces their dicts
         groups = [g for opt in (self.fb_opt, self.actor_opt) for g in opt.param_groups]
         for g, base in zip(groups, self._base_lrs):
             g["lr"] = base * factor
