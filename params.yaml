@@ -87,11 +87,11 @@ fb:                      # Forward-Backward (paper: Table 3 = profiles/paper.yam
   lr_decay_to: 0.1       # lr multiplier reached at lr_decay_steps
   grad_clamp: null       # clamp each gradient element to +-grad_clamp (null: off)
   init: orthogonal       # default (PyTorch) | orthogonal (orthogonal weights, zero biases, as the public FB code)
-  target_heads: min      # FB target over the two F heads: min (the paper) | mean
+  target_heads: mean     # FB target over the two F heads: min (the paper) | mean (the actor keeps the min; docs/fb_study.md trial 12)
   standardize_obs: false # networks see z-scored observations (statistics of the train data; the paper: raw)
   batch_size: 256
   discount: 0.99
-  tau: 0.01
+  tau: 0.005              # paper 0.01; a slower target halves the late decay at this budget (docs/fb_study.md trial 10)
   ortho_coef: 1.0
   z_mix_ratio: 0.5
   policy_noise: 0.2

@@ -81,9 +81,12 @@ def main() -> None:
                                  fb_lib.data_fingerprint(train.arrays()))
         labels = cfb.inference_labels(train, cfg.inference_labels, a.seed)
         print(f"training in {run_dir} up to {min(a.steps, cfg.num_steps)} of {cfg.num_steps} updates", flush=True)
+        t0 = time.perf_counter()
         model = fb_lib.train(cfg, train.arrays(), run_dir, progress=False, stop_after=min(a.steps, cfg.num_steps),
                              eval_fn=lambda model, step: curve_eval(model, labels, cfg.discount))
         print(open(run_dir / "curve.csv").read(), flush=True)
+        print(f"this call: {(time.perf_counter() - t0) / 60:.1f} min wall (a resumed run counts only its new updates)",
+              flush=True)
         if a.steps >= cfg.num_steps:  # finished: the notebook's final evaluation (reward-inferred z, Eq. 3)
             rz = {t: cfb.task_z(model, labels, t, env) for t in envs.TASKS}
             rets = ev.evaluate_tasks(lambda t: fb_lib.make_policy(model, rz[t]), "train", envs.TASKS,

@@ -9,6 +9,13 @@ the TD7 notebook does for one (context, task). Every `--eval-every` updates: the
 `evaluation.curve_rollouts` episodes on the notebook's curve spawns; at the end the IQM over
 `evaluation.rollouts` episodes on the evaluation spawns. Writes one JSON record: the settings, ms per update
 (evaluations excluded), the evaluations, the final IQM and the CPU.
+
+    python benchmarks/td7_probe.py --stage-run --seed 1 [--steps 8000]
+
+With `--stage-run`, the oracles of the `td7@<seed>` stage (its config, order, evaluations and checkpoint
+folders, notebooks/05_td7_oracle.py) are trained one after the other, each up to `--steps` updates or to
+its end when `--steps` is left out. So a seed can be trained in pieces beside other work, and a later
+`dvc repro` of that stage resumes or just loads them. `--out`, `--set` and `--eval-every` do not apply.
 """
 
 from __future__ import annotations
@@ -29,21 +36,30 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--context", default="train")
     ap.add_argument("--task", default=None, help="default: the context's own task")
-    ap.add_argument("--steps", type=int, default=16000)
+    ap.add_argument("--steps", type=int, default=None, help="default: 16000 (--stage-run: the stage's num_steps)")
     ap.add_argument("--eval-every", type=int, default=2000)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a td7 setting to change")
-    ap.add_argument("--out", required=True)
+    ap.add_argument("--out", default=None, help="the JSON record (required without --stage-run)")
+    ap.add_argument("--stage-run", action="store_true", help="train the td7@<seed> stage's oracles in its folders")
     a = ap.parse_args()
+    if not a.stage_run and a.out is None:
+        ap.error("--out is required without --stage-run")
+    if a.stage_run and (a.set or a.out):
+        ap.error("--stage-run trains the stage's own config: --set and --out do not apply")
     torch.set_num_threads(a.threads)
-    P = config.fill(env=None, td7=None, evaluation=None, contexts=None)
+    P = config.fill(env=None, td7=None, evaluation=None, contexts=None, train_tasks=None)
     section = dict(P["td7"])
     for kv in a.set:
         key, _, value = kv.partition("=")
         section[key] = yaml.safe_load(value)
     env = config.from_dict(ev.EnvConfig, P["env"], "env")
     evc = config.from_dict(ev.EvalConfig, P["evaluation"], "evaluation")
+    if a.stage_run:
+        stage_run(P, env, evc, a.seed, a.steps)
+        return
+    a.steps = 16000 if a.steps is None else a.steps
     cfg = config.from_dict(td7_lib.TD7Config, {**section, "seed": a.seed, "num_steps": a.steps,
                                                "eval_every": a.eval_every, "checkpoint_every": a.steps,
                                                "device": "cpu"}, "td7")
@@ -53,9 +69,7 @@ def main() -> None:
     task = a.task or contexts[a.context].task
     if task is None:
         raise SystemExit(f"context {a.context!r} has no task of its own: pass --task")
-    ds = data.load_dataset(f"data/datasets/{a.context}.npz")
-    arrays = {k: v for k, v in ds.arrays().items() if k in ("observation", "action", "next_observation")}
-    arrays["reward"] = ds.rewards(task, env.reward, env.dense_margin)
+    arrays = labelled_arrays(a.context, task, env)
     evals, eval_seconds = [], [0.0]
 
     def eval_fn(agent, step):
@@ -79,6 +93,37 @@ def main() -> None:
               **data.machine_info()}
     print(record, flush=True)
     common.write_json(a.out, record)
+
+
+def labelled_arrays(context: str, task: str, env) -> dict:
+    """The TD7 notebook's training arrays for one (context, task): transitions labelled with the task's reward."""
+    ds = data.load_dataset(f"data/datasets/{context}.npz")
+    arrays = {k: v for k, v in ds.arrays().items() if k in ("observation", "action", "next_observation")}
+    arrays["reward"] = ds.rewards(task, env.reward, env.dense_margin)
+    return arrays
+
+
+def stage_run(P: dict, env, evc, seed: int, steps: int | None) -> None:
+    """Train the oracles of stage td7@<seed> in the notebook's order and checkpoint folders."""
+    cfg = config.from_dict(td7_lib.TD7Config, {**P["td7"], "seed": seed}, "td7")
+    contexts = envs.load_contexts({"contexts": P["contexts"]})
+    runs = [(c.name, c.task) for c in contexts.values() if c.name != "train"]
+    runs += [("train", t) for t in config.parse_train_tasks(P["train_tasks"])]
+    for ctx_name, task in runs:
+        arrays = labelled_arrays(ctx_name, task, env)
+
+        def eval_fn(agent, step, ctx_name=ctx_name, task=task):  # the notebook's learning-curve evaluation
+            r = ev.evaluate(td7_lib.make_policy(agent), contexts[ctx_name], task, evc.curve_rollouts,
+                            evc.eval_seed + 1_000_000, env.reward, env.dense_margin)
+            return {"return": float(np.mean(r))}
+
+        run_dir = common.run_dir("data/checkpoints", f"td7_{ctx_name}_{task}_seed{seed}", config.to_dict(cfg),
+                                 td7_lib.data_fingerprint(arrays))
+        stop = cfg.num_steps if steps is None else min(steps, cfg.num_steps)
+        t0 = time.perf_counter()
+        td7_lib.train(cfg, arrays, run_dir, eval_fn=eval_fn, progress=False, stop_after=stop)
+        print(f"{ctx_name}/{task}: {stop} of {cfg.num_steps} updates in {run_dir} "
+              f"({(time.perf_counter() - t0) / 60:.1f} min this call)", flush=True)
 
 
 if __name__ == "__main__":
