@@ -244,6 +244,7 @@ stages:
       - cfb_lib/common.py
       - cfb_lib/config.py
       - cfb_lib/data.py
+      - cfb_lib/dataset_size.py
       - cfb_lib/envs.py
       - cfb_lib/evaluation.py
       - cfb_lib/fb.py

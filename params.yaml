@@ -125,6 +125,7 @@ cfb:
   oracle_penalty: 1.0    # diagnostic: Δr from the true test dynamics (not the paper's method)
   scale_ablation: [0.1, 0.3, 1.0, 3.0]  # delta_r_scale values of the Δr-weight ablation (every test context)
   dataset_sizes: [1000, 3000, 10000, 30000, 100000]  # |d_c| of the dataset-size study (stage dataset_size)
+  workers: 2             # dataset-size points side by side, one process and one torch thread each
 
 td7:                     # offline TD7 oracle (Table 4 = profiles/paper.yaml); reduced widths and steps
   batch_size: 256

@@ -72,36 +72,31 @@ def main() -> None:
     evc = config.from_dict(ev.EvalConfig, P["evaluation"], "evaluation")
     train = data.load_dataset("data/datasets/train.npz")
 
-    def curve_eval(model, labels, discount):  # the FB notebook's learning-curve evaluation
-        return cfb.train_context_eval(model, labels, env, evc.curve_rollouts, evc.eval_seed + 1_000_000, discount)
-
     if a.stage_run:  # the FB notebook's config, folder and evaluations (notebooks/02_fb_pretraining.py)
         cfg = config.from_dict(fb_lib.FBConfig, {**fb_section, "seed": a.seed}, "fb")
-        run_dir = common.run_dir("data/checkpoints", f"fb_seed{a.seed}", config.to_dict(cfg),
-                                 fb_lib.data_fingerprint(train.arrays()))
+        run_dir = fb_lib.stage_run_dir(cfg, train.arrays())
         labels = cfb.inference_labels(train, cfg.inference_labels, a.seed)
         print(f"training in {run_dir} up to {min(a.steps, cfg.num_steps)} of {cfg.num_steps} updates", flush=True)
         t0 = time.perf_counter()
         model = fb_lib.train(cfg, train.arrays(), run_dir, progress=False, stop_after=min(a.steps, cfg.num_steps),
-                             eval_fn=lambda model, step: curve_eval(model, labels, cfg.discount))
+                             eval_fn=cfb.fb_curve_eval(labels, env, evc, cfg.discount))
         print(open(run_dir / "curve.csv").read(), flush=True)
         print(f"this call: {(time.perf_counter() - t0) / 60:.1f} min wall (a resumed run counts only its new updates)",
               flush=True)
         if a.steps >= cfg.num_steps:  # finished: the notebook's final evaluation (reward-inferred z, Eq. 3)
-            rz = {t: cfb.task_z(model, labels, t, env) for t in envs.TASKS}
-            rets = ev.evaluate_tasks(lambda t: fb_lib.make_policy(model, rz[t]), "train", envs.TASKS,
-                                     evc.rollouts, evc.eval_seed, env)
+            _, rets = cfb.train_context_returns(model, labels, env, evc.rollouts, evc.eval_seed)
             print("final IQM:", {t: round(ev.iqm(np.asarray(r)), 1) for t, r in rets.items()}, flush=True)
         return
     cfg = config.from_dict(fb_lib.FBConfig, {**fb_section, "seed": a.seed, "num_steps": a.steps,
                                              "eval_every": a.eval_every, "checkpoint_every": 0,
                                              "device": "cpu"}, "fb")
     labels = cfb.inference_labels(train, cfg.inference_labels, a.seed)
+    curve = cfb.fb_curve_eval(labels, env, evc, cfg.discount)
     evals, eval_seconds = [], [0.0]
 
     def eval_fn(model, step):
         t0 = time.perf_counter()
-        out = curve_eval(model, labels, cfg.discount)
+        out = curve(model, step)
         evals.append({"step": step, **{k: round(v, 4) for k, v in out.items()}})
         print(evals[-1], flush=True)
         eval_seconds[0] += time.perf_counter() - t0

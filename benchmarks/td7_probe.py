@@ -37,7 +37,7 @@ def main() -> None:
     ap.add_argument("--context", default="train")
     ap.add_argument("--task", default=None, help="default: the context's own task")
     ap.add_argument("--steps", type=int, default=None, help="default: 16000 (--stage-run: the stage's num_steps)")
-    ap.add_argument("--eval-every", type=int, default=2000)
+    ap.add_argument("--eval-every", type=int, default=None, help="default: 2000")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a td7 setting to change")
@@ -46,8 +46,8 @@ def main() -> None:
     a = ap.parse_args()
     if not a.stage_run and a.out is None:
         ap.error("--out is required without --stage-run")
-    if a.stage_run and (a.set or a.out):
-        ap.error("--stage-run trains the stage's own config: --set and --out do not apply")
+    if a.stage_run and (a.set or a.out or a.eval_every is not None):
+        ap.error("--stage-run trains the stage's own config: --set, --out and --eval-every do not apply")
     torch.set_num_threads(a.threads)
     P = config.fill(env=None, td7=None, evaluation=None, contexts=None, train_tasks=None)
     section = dict(P["td7"])
@@ -60,6 +60,7 @@ def main() -> None:
         stage_run(P, env, evc, a.seed, a.steps)
         return
     a.steps = 16000 if a.steps is None else a.steps
+    a.eval_every = 2000 if a.eval_every is None else a.eval_every
     cfg = config.from_dict(td7_lib.TD7Config, {**section, "seed": a.seed, "num_steps": a.steps,
                                                "eval_every": a.eval_every, "checkpoint_every": a.steps,
                                                "device": "cpu"}, "td7")
@@ -69,7 +70,7 @@ def main() -> None:
     task = a.task or contexts[a.context].task
     if task is None:
         raise SystemExit(f"context {a.context!r} has no task of its own: pass --task")
-    arrays = labelled_arrays(a.context, task, env)
+    arrays = td7_lib.labelled_arrays(data.load_dataset(f"data/datasets/{a.context}.npz"), task, env)
     evals, eval_seconds = [], [0.0]
 
     def eval_fn(agent, step):
@@ -95,33 +96,17 @@ def main() -> None:
     common.write_json(a.out, record)
 
 
-def labelled_arrays(context: str, task: str, env) -> dict:
-    """The TD7 notebook's training arrays for one (context, task): transitions labelled with the task's reward."""
-    ds = data.load_dataset(f"data/datasets/{context}.npz")
-    arrays = {k: v for k, v in ds.arrays().items() if k in ("observation", "action", "next_observation")}
-    arrays["reward"] = ds.rewards(task, env.reward, env.dense_margin)
-    return arrays
-
-
 def stage_run(P: dict, env, evc, seed: int, steps: int | None) -> None:
-    """Train the oracles of stage td7@<seed> in the notebook's order and checkpoint folders."""
+    """Train the oracles of stage td7@<seed> with the notebook's runs, folders and curve evaluation."""
     cfg = config.from_dict(td7_lib.TD7Config, {**P["td7"], "seed": seed}, "td7")
     contexts = envs.load_contexts({"contexts": P["contexts"]})
-    runs = [(c.name, c.task) for c in contexts.values() if c.name != "train"]
-    runs += [("train", t) for t in config.parse_train_tasks(P["train_tasks"])]
-    for ctx_name, task in runs:
-        arrays = labelled_arrays(ctx_name, task, env)
-
-        def eval_fn(agent, step, ctx_name=ctx_name, task=task):  # the notebook's learning-curve evaluation
-            r = ev.evaluate(td7_lib.make_policy(agent), contexts[ctx_name], task, evc.curve_rollouts,
-                            evc.eval_seed + 1_000_000, env.reward, env.dense_margin)
-            return {"return": float(np.mean(r))}
-
-        run_dir = common.run_dir("data/checkpoints", f"td7_{ctx_name}_{task}_seed{seed}", config.to_dict(cfg),
-                                 td7_lib.data_fingerprint(arrays))
+    for ctx_name, task in td7_lib.stage_runs(contexts, config.parse_train_tasks(P["train_tasks"])):
+        arrays = td7_lib.labelled_arrays(data.load_dataset(f"data/datasets/{ctx_name}.npz"), task, env)
+        run_dir = td7_lib.stage_run_dir(cfg, ctx_name, task, arrays)
         stop = cfg.num_steps if steps is None else min(steps, cfg.num_steps)
         t0 = time.perf_counter()
-        td7_lib.train(cfg, arrays, run_dir, eval_fn=eval_fn, progress=False, stop_after=stop)
+        td7_lib.train(cfg, arrays, run_dir, eval_fn=td7_lib.curve_eval(contexts[ctx_name], task, env, evc),
+                      progress=False, stop_after=stop)
         print(f"{ctx_name}/{task}: {stop} of {cfg.num_steps} updates in {run_dir} "
               f"({(time.perf_counter() - t0) / 60:.1f} min this call)", flush=True)
 

@@ -124,6 +124,8 @@ class CFBConfig:
     """delta_r_scale values of the Δr-weight ablation in every test context (the paper's method: 1)"""
     dataset_sizes: list[int] = dataclasses.field(default_factory=lambda: [1_000, 3_000, 10_000, 30_000, 100_000])
     """sizes |d_c| of the test-context data the classifiers train on, in the dataset-size study"""
+    workers: int = 1
+    """processes side by side for the dataset-size study's points (one torch thread each; results do not change)"""
 
     def __post_init__(self) -> None:
         if self.ablation_steps <= 0 or any(k <= 0 for k in self.ablation_labels):
@@ -132,6 +134,8 @@ class CFBConfig:
             raise ValueError(f"cfb.dataset_sizes: need sizes >= 2, got {self.dataset_sizes!r}")
         if not all(v >= 0 for v in self.scale_ablation):
             raise ValueError(f"cfb.scale_ablation: every scale must be >= 0, got {self.scale_ablation!r}")
+        if self.workers < 1:
+            raise ValueError(f"cfb.workers must be >= 1, got {self.workers!r}")
         if not self.oracle_penalty > 0:
             raise ValueError(f"cfb.oracle_penalty must be > 0, got {self.oracle_penalty!r}")
 
@@ -194,16 +198,24 @@ def actor_saturation(model, zs: list, n: int = 512, seed: int = 0) -> float:
     return float(np.mean(sat))
 
 
-def train_context_eval(model, labels: "Dataset", env_cfg, episodes: int, seed: int, discount: float) -> dict:
-    """The learning-curve evaluation of an FB model in the train context, per task: the mean return over
-    `episodes` rollouts (z from `labels`, Eq. 3), the value-map Spearman ρ (`evaluation.value_map_correlation`)
-    and the share of detour cells where greedy ascent on the value map goes the right way (`value_map_ascent`);
-    plus `actor_saturation` (share of saturated action components over states and the four z)."""
+def train_context_returns(model, labels: "Dataset", env_cfg, episodes: int, seed: int) -> tuple[dict, dict]:
+    """({task: z}, {task: returns [episodes]}) in the train context, z from `labels` with each task's reward (Eq. 3)."""
     from cfb_lib import envs, evaluation, fb
 
     zs = {t: task_z(model, labels, t, env_cfg) for t in envs.TASKS}
     rets = evaluation.evaluate_tasks(lambda t: fb.make_policy(model, zs[t]), "train", envs.TASKS, episodes, seed,
                                      env_cfg)
+    return zs, rets
+
+
+def train_context_eval(model, labels: "Dataset", env_cfg, episodes: int, seed: int, discount: float) -> dict:
+    """The learning-curve evaluation of an FB model in the train context, per task: the mean return over
+    `episodes` rollouts (z from `labels`, Eq. 3), the value-map Spearman ρ (`evaluation.value_map_correlation`)
+    and the share of detour cells where greedy ascent on the value map goes the right way (`value_map_ascent`);
+    plus `actor_saturation` (share of saturated action components over states and the four z)."""
+    from cfb_lib import envs, evaluation
+
+    zs, rets = train_context_returns(model, labels, env_cfg, episodes, seed)
     out = {f"return_{t}": float(np.mean(r)) for t, r in rets.items()}
     out["actor_saturation"] = actor_saturation(model, list(zs.values()))
     for t in envs.TASKS:
@@ -211,6 +223,13 @@ def train_context_eval(model, labels: "Dataset", env_cfg, episodes: int, seed: i
         out[f"corr_{t}"] = evaluation.value_map_correlation(value_fn, "train", t, discount=discount)
         out[f"ascent_{t}"] = evaluation.value_map_ascent(value_fn, "train", t)
     return out
+
+
+def fb_curve_eval(labels: "Dataset", env_cfg, eval_cfg, discount: float):
+    """The fb stage's learning-curve evaluation, eval_fn(model, step) -> `train_context_eval` over
+    `curve_rollouts` episodes on the curve spawns (seed `eval_seed` + 1,000,000, apart from the final ones)."""
+    return lambda model, step: train_context_eval(model, labels, env_cfg, eval_cfg.curve_rollouts,
+                                                  eval_cfg.eval_seed + 1_000_000, discount)
 
 
 def task_policy(model, labels: "Dataset", task: str, env_cfg, classifier=None, delta_r_scale: float = 1.0):

@@ -46,6 +46,43 @@ def data_fingerprint(arrays: dict[str, np.ndarray]) -> str:
     return h.hexdigest()[:16]
 
 
+def file_digest(path: str | os.PathLike) -> str:
+    """Short sha256 of a file's bytes (keys cached results on the files they were computed from)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()[:16]
+
+
+def _threaded_call(args: tuple) -> Any:
+    fn, threads, x = args
+    torch.set_num_threads(threads)
+    return fn(x)
+
+
+def map_processes(fn: Callable[[Any], Any], items: list, workers: int = 1, desc: str = "jobs",
+                  progress: bool = True) -> list:
+    """[fn(x) for x in items], `workers` spawned processes side by side when workers > 1, results in order.
+
+    Each worker runs one item at a time with one torch thread, so an item's result does not depend on how
+    many run at once (equal to `workers: 1` under `runtime.threads: 1`). `fn` must be a module-level function.
+    """
+    from tqdm.auto import tqdm
+
+    if workers <= 1:
+        return [fn(x) for x in tqdm(items, desc=desc, disable=not progress)]
+    import concurrent.futures as cf
+    import multiprocessing as mp
+
+    with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+        futures = [pool.submit(_threaded_call, (fn, 1, x)) for x in items]
+        with tqdm(total=len(futures), desc=f"{desc} ({workers} workers)", disable=not progress) as bar:
+            for _ in cf.as_completed(futures):
+                bar.update(1)
+        return [f.result() for f in futures]
+
+
 EXTENDABLE_KEYS = ("num_steps",)
 """config keys a resumed training run may change: a longer run continues a shorter one's checkpoint"""
 

@@ -398,8 +398,7 @@ def collect_cached(context: envs.Context, steps: int, cfg: DataConfig, cache_dir
 
 
 def _collect_job(args: tuple) -> Dataset:
-    context, steps, cfg, cache_dir, agent, threads = args
-    torch.set_num_threads(threads)
+    context, steps, cfg, cache_dir, agent = args
     return collect_cached(context, steps, cfg, cache_dir, agent, progress=False)
 
 
@@ -412,16 +411,8 @@ def collect_many(jobs: list[tuple[envs.Context, int, str | None]], cfg: DataConf
     """
     if cfg.workers <= 1:
         return [collect_cached(c, s, cfg, cache_dir, a, progress) for c, s, a in jobs]
-    import concurrent.futures as cf
-    import multiprocessing as mp
-
-    args = [(c, s, cfg, cache_dir, a, 1) for c, s, a in jobs]
-    with cf.ProcessPoolExecutor(cfg.workers, mp_context=mp.get_context("spawn")) as pool:
-        futures = [pool.submit(_collect_job, x) for x in args]
-        with tqdm(total=len(futures), desc=f"collections ({cfg.workers} workers)", disable=not progress) as bar:
-            for _ in cf.as_completed(futures):
-                bar.update(1)
-        return [f.result() for f in futures]
+    return common.map_processes(_collect_job, [(c, s, cfg, cache_dir, a) for c, s, a in jobs], cfg.workers,
+                                desc="collections", progress=progress)
 
 
 def binned_mean(xy: np.ndarray, values: np.ndarray, cell: float) -> np.ndarray:

@@ -561,6 +561,11 @@ def data_fingerprint(data: dict[str, np.ndarray]) -> str:
     return common.data_fingerprint({k: np.asarray(data[k], dtype=np.float32) for k in DATA_KEYS})
 
 
+def stage_run_dir(cfg: FBConfig, data: dict[str, np.ndarray], root: str | Path = "data/checkpoints") -> Path:
+    """The fb@<seed> stage's checkpoint folder: keyed on the config (`num_steps` aside) and the data's content."""
+    return common.run_dir(root, f"fb_seed{cfg.seed}", to_dict(cfg), data_fingerprint(data))
+
+
 def _dataset(cfg: FBConfig, data: dict, device: torch.device) -> dict[str, Tensor]:
     dims = {"observation": cfg.arch.obs_dim, "action": cfg.arch.action_dim, "next_observation": cfg.arch.obs_dim}
     out, n = {}, None

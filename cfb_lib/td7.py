@@ -52,7 +52,7 @@ from tqdm.auto import tqdm
 from cfb_lib import common
 from cfb_lib.common import (EXTENDABLE_KEYS, atomic_write_text, check_not_longer, get_device, load_checkpoint,
                             save_checkpoint)
-from cfb_lib.config import from_dict
+from cfb_lib.config import from_dict, to_dict
 
 _FORMAT = "cfb_lib.td7/1"
 _AGENT_FORMAT = "cfb_lib.td7.agent/1"
@@ -595,6 +595,46 @@ def make_policy(agent: TD7Agent) -> Callable[[np.ndarray], np.ndarray]:
         return agent.act(o.reshape(-1, agent.obs_dim)).cpu().numpy().astype(np.float32)
 
     return policy
+
+
+# ------------------------------------------------------------------------------------------------
+# The td7@<seed> stage's runs (shared by notebooks/05_td7_oracle.py and benchmarks/td7_probe.py)
+# ------------------------------------------------------------------------------------------------
+
+
+def stage_runs(contexts: dict, train_tasks: list[str]) -> list[tuple[str, str]]:
+    """(context, task) of every oracle of a td7 stage, in its order: each test context with its own task, then
+    the train context with each of `train_tasks`."""
+    runs = [(c.name, c.task) for c in contexts.values() if c.name != "train"]
+    return runs + [("train", t) for t in train_tasks]
+
+
+def labelled_arrays(ds, task: str, env_cfg) -> dict[str, np.ndarray]:
+    """A dataset's transitions labelled with the reward r(s', a) of `task` (`env.reward`); episodes end by
+    time limit only, so not_done = 1 everywhere and is left out."""
+    arrays = {k: ds.arrays()[k] for k in ("observation", "action", "next_observation")}
+    arrays["reward"] = ds.rewards(task, env_cfg.reward, env_cfg.dense_margin)  # [N]
+    return arrays
+
+
+def stage_run_dir(cfg: "TD7Config", context: str, task: str, arrays: dict[str, np.ndarray],
+                  root: str | Path = "data/checkpoints") -> Path:
+    """The checkpoint folder of one oracle, keyed on its config and its labelled data's content."""
+    return common.run_dir(root, f"td7_{context}_{task}_seed{cfg.seed}", to_dict(cfg),
+                          data_fingerprint(arrays))
+
+
+def curve_eval(context, task: str, env_cfg, eval_cfg) -> Callable[["TD7Agent", int], dict]:
+    """The stage's learning-curve evaluation: the mean return over `curve_rollouts` episodes on the curve
+    spawns (seed `eval_seed` + 1,000,000, apart from the final evaluation's)."""
+    from cfb_lib import evaluation as ev
+
+    def eval_fn(agent: "TD7Agent", step: int) -> dict:
+        r = ev.evaluate(make_policy(agent), context, task, eval_cfg.curve_rollouts, eval_cfg.eval_seed + 1_000_000,
+                        env_cfg.reward, env_cfg.dense_margin)
+        return {"return": float(np.mean(r))}
+
+    return eval_fn
 
 
 # ------------------------------------------------------------------------------------------------

@@ -56,14 +56,12 @@ pd.Series(config.to_dict(CFG.arch)).to_frame("arch").T
 # function evaluates every method: 1000-step rollouts with the mean action, many episodes side by side.
 
 # %%
-def eval_fn(model, step):
-    """Mean return per task, and two value-map diagnostics of V_z(s) = min_k F_k(s, π(s, z), z)·z on the reachable
-    grid (zero velocity): the Spearman ρ with the true γ^(steps to target) from the planner's path length, and
-    the ascent share, the share of cells behind a wall where V's best neighbour is closer along the free path
-    (a myopic "closer is better" map scores about 0.65 there, the true map 1)."""
-    return cfb.train_context_eval(model, LABELS, ENV, EVAL.curve_rollouts, EVAL.eval_seed + 1_000_000, CFG.discount)
-
-
+# The learning curve: every `fb.eval_every` updates, the mean return per task and two value-map diagnostics of
+# V_z(s) = min_k F_k(s, π(s, z), z)·z on the reachable grid (zero velocity): the Spearman ρ with the true
+# γ^(steps to target) from the planner's path length, and the ascent share, the share of cells behind a wall
+# where V's best neighbour is closer along the free path (a myopic "closer is better" map scores about 0.65
+# there, the true map 1).
+eval_fn = cfb.fb_curve_eval(LABELS, ENV, EVAL, CFG.discount)
 MYOPIC_ASCENT = float(np.mean([ev.value_map_ascent(  # the reference line: a straight-line "closer is better" map
     lambda o, t=t: -np.hypot(o[:, 0] - envs.TARGETS[t][0], o[:, 1] - envs.TARGETS[t][1]), "train", t)
     for t in envs.TASKS]))
@@ -79,8 +77,7 @@ MYOPIC_ASCENT = float(np.mean([ev.value_map_ascent(  # the reference line: a str
 # `data/models/fb/seed<seed>.pt`.
 
 # %%
-run_dir = common.run_dir("data/checkpoints", f"fb_seed{seed}", config.to_dict(CFG),
-                         fb_lib.data_fingerprint(TRAIN.arrays()))
+run_dir = fb_lib.stage_run_dir(CFG, TRAIN.arrays())
 t0 = time.perf_counter()
 model = fb_lib.train(CFG, TRAIN.arrays(), run_dir, eval_fn=eval_fn, progress=progress)
 train_seconds = time.perf_counter() - t0
@@ -129,9 +126,7 @@ plt.show()
 
 # %%
 goal_z = {t: model.infer_z_goal(np.array([*envs.TARGETS[t], 0.0, 0.0], dtype=np.float32)) for t in envs.TASKS}
-reward_z = {t: cfb.task_z(model, LABELS, t, ENV) for t in envs.TASKS}  # Eq. 3, once per task
-reward_returns = ev.evaluate_tasks(lambda t: fb_lib.make_policy(model, reward_z[t]), "train", envs.TASKS,
-                                   EVAL.rollouts, EVAL.eval_seed, ENV)
+reward_z, reward_returns = cfb.train_context_returns(model, LABELS, ENV, EVAL.rollouts, EVAL.eval_seed)  # Eq. 3
 goal_returns = ev.evaluate_tasks(lambda t: fb_lib.make_policy(model, goal_z[t]), "train", envs.TASKS,
                                  EVAL.rollouts, EVAL.eval_seed, ENV)
 rng = np.random.default_rng(0)

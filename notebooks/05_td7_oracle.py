@@ -42,8 +42,7 @@ ENV = config.from_dict(ev.EnvConfig, P["env"], "env")
 EVAL = config.from_dict(ev.EvalConfig, P["evaluation"], "evaluation")
 CFG = config.from_dict(td7_lib.TD7Config, {**P["td7"], "seed": seed}, "td7")
 CONTEXTS = envs.load_contexts({"contexts": P["contexts"]})
-RUNS = [(c.name, c.task) for c in CONTEXTS.values() if c.name != "train"]
-RUNS += [("train", t) for t in config.parse_train_tasks(P["train_tasks"])]
+RUNS = td7_lib.stage_runs(CONTEXTS, config.parse_train_tasks(P["train_tasks"]))
 pd.DataFrame(RUNS, columns=["context", "task"])
 
 # %% [markdown]
@@ -55,18 +54,10 @@ pd.DataFrame(RUNS, columns=["context", "task"])
 # %%
 records, curves, seconds = [], [], {}
 for ctx_name, task in RUNS:
-    ds = data.load_dataset(f"data/datasets/{ctx_name}.npz")
-    arrays = {k: ds.arrays()[k] for k in ("observation", "action", "next_observation")}
-    arrays["reward"] = ds.rewards(task, ENV.reward, ENV.dense_margin)
-
-    def eval_fn(agent, step, ctx_name=ctx_name, task=task):
-        r = ev.evaluate(td7_lib.make_policy(agent), CONTEXTS[ctx_name], task, EVAL.curve_rollouts,
-                        EVAL.eval_seed + 1_000_000, ENV.reward, ENV.dense_margin)
-        return {"return": float(np.mean(r))}
-
+    arrays = td7_lib.labelled_arrays(data.load_dataset(f"data/datasets/{ctx_name}.npz"), task, ENV)
+    eval_fn = td7_lib.curve_eval(CONTEXTS[ctx_name], task, ENV, EVAL)
     # checkpoint folder keyed on the config and the labelled data's content: other data, new folder
-    run_dir = common.run_dir("data/checkpoints", f"td7_{ctx_name}_{task}_seed{seed}", config.to_dict(CFG),
-                             td7_lib.data_fingerprint(arrays))
+    run_dir = td7_lib.stage_run_dir(CFG, ctx_name, task, arrays)
     t0 = time.perf_counter()
     agent = td7_lib.train(CFG, arrays, run_dir, eval_fn=eval_fn, progress=progress)
     seconds[f"{ctx_name}/{task}"] = round(time.perf_counter() - t0, 1)

@@ -31,14 +31,12 @@ seeds = None
 progress = True
 
 # %%
-
 import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
-from tqdm.auto import tqdm
 
-from cfb_lib import cfb as cfb_lib, classifiers as clf_lib, common, config, data, envs, evaluation as ev, plots
-from cfb_lib import fb as fb_lib
+from cfb_lib import cfb as cfb_lib, common, config, data, envs, evaluation as ev, plots
+from cfb_lib import dataset_size, fb as fb_lib
 
 P = config.fill(runtime=runtime, env=env, contexts=contexts, evaluation=evaluation, cfb=cfb,
                 classifiers=classifiers, fb=fb, seeds=seeds)
@@ -50,33 +48,27 @@ SEEDS = config.parse_seeds(P["seeds"])
 CONTEXTS = envs.load_contexts({"contexts": P["contexts"]})
 TEST = [c for c in CONTEXTS.values() if c.name != "train"]
 TRAIN = data.load_dataset("data/datasets/train.npz")
-FULL = {c.name: data.load_dataset(f"data/datasets/{c.name}.npz") for c in TEST}
 K = config.from_dict(fb_lib.FBConfig, P["fb"], "fb").inference_labels
 LABELS = {s: cfb_lib.inference_labels(TRAIN, K, s) for s in SEEDS}  # the cfb stage's labels
 models = {s: fb_lib.load_model(f"data/models/fb/seed{s}.pt") for s in SEEDS}
-impossible = {(c.name, s): cfb_lib.DynamicsOracle(c).changed(LABELS[s].observation, LABELS[s].action,
-                                                            LABELS[s].next_observation) for c in TEST for s in SEEDS}
-pd.DataFrame({c.name: {"collected": len(FULL[c.name]),
-                       "sizes": [min(n, len(FULL[c.name])) for n in CFB.dataset_sizes]} for c in TEST})
+collected = {c.name: len(data.load_dataset(f"data/datasets/{c.name}.npz")) for c in TEST}
+pd.DataFrame({c.name: {"collected": collected[c.name], "sizes": [min(n, collected[c.name]) for n in CFB.dataset_sizes]}
+              for c in TEST})
 
 # %% [markdown]
 # ## Classifiers and CFB at each size
+#
+# `cfb_lib.dataset_size` runs the points (seed, context, size) in `cfb.workers` processes side by side, one
+# torch thread each, so the result does not depend on the number of workers. Each finished point is cached in
+# `data/cache/dataset_size/` under a hash of its settings and of the bytes of the files it reads (train and
+# test datasets, the seed's FB model): an interrupted stage resumes with the points it has not done, and
+# `python -m cfb_lib.dataset_size` computes them ahead of the stage.
 
 # %%
-records, checks = [], []
-jobs = [(s, c, n) for s in SEEDS for c in TEST for n in CFB.dataset_sizes]
-for s, ctx, n in tqdm(jobs, desc="sizes", disable=not progress):
-    size = min(n, len(FULL[ctx.name]))
-    subset = data.subsample(FULL[ctx.name], size, seed=s)
-    cfg = config.from_dict(clf_lib.ClassifierConfig, {**P["classifiers"], "seed": s}, "classifiers")
-    clf, m = clf_lib.train_classifiers(cfg, TRAIN.arrays(), subset.arrays(), progress=False)
-    lab = LABELS[s]
-    dr = clf.delta_r(lab.observation, lab.action, lab.next_observation).cpu().numpy()
-    r = ev.evaluate(cfb_lib.task_policy(models[s], lab, ctx.task, ENV, clf, CFB.delta_r_scale), ctx, ctx.task,
-                    EVAL.rollouts, EVAL.eval_seed, ENV.reward, ENV.dense_margin)
-    records += [{**rec, "size": size} for rec in ev.return_records("CFB", ctx.name, ctx.task, s, r)]
-    checks.append({"seed": s, "context": ctx.name, "size": size, "heldout_acc_trans": m["heldout_acc_trans"],
-                   **cfb_lib.delta_r_check(dr, impossible[(ctx.name, s)])})
+points, settings = dataset_size.stage_points(P, SEEDS)
+done = dataset_size.run_points(points, settings, "data/cache/dataset_size", CFB.workers, progress)
+records = [rec for d in done for rec in d["records"]]
+checks = [d["check"] for d in done]
 returns = pd.DataFrame(records)
 check = pd.DataFrame(checks)
 

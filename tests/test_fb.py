@@ -327,9 +327,10 @@ def test_other_data_gets_a_new_run_folder_and_is_never_resumed(tmp_path):
 
     cfg = tiny_cfg(num_steps=20)
     data, other = toy_data(seed=0), toy_data(seed=1)
-    run_a = common.run_dir(tmp_path, "fb_seed3", fb.to_dict(cfg), fb.data_fingerprint(data))
-    run_b = common.run_dir(tmp_path, "fb_seed3", fb.to_dict(cfg), fb.data_fingerprint(other))
+    run_a, run_b = fb.stage_run_dir(cfg, data, tmp_path), fb.stage_run_dir(cfg, other, tmp_path)  # the fb stage's
+    assert run_a == common.run_dir(tmp_path, f"fb_seed{cfg.seed}", fb.to_dict(cfg), fb.data_fingerprint(data))
     assert run_a != run_b  # other data: a new folder, the old one is left alone
+    assert fb.stage_run_dir(dataclasses.replace(cfg, num_steps=99), data, tmp_path) == run_a  # longer: continues
     assert fb.data_fingerprint(toy_data(seed=0)) == fb.data_fingerprint(data)  # same content, same folder
     a = fb.train(cfg, data, run_a, progress=False)
     b = fb.train(cfg, other, run_b, progress=False)

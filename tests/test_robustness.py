@@ -370,8 +370,11 @@ def test_data_fingerprint_follows_content():
     c["action"][2, 1] = 0.5
     assert common.data_fingerprint(c) != common.data_fingerprint(a)
     assert common.data_fingerprint({"x": np.zeros(4, np.float32)}) != common.data_fingerprint({"x": np.zeros(4)})
-    for nb in ("02_fb_pretraining.py", "05_td7_oracle.py"):  # the notebooks key their runs on it
-        assert "data_fingerprint(" in (ROOT / "notebooks" / nb).read_text(), nb
+    # the notebooks and the probes' --stage-run key their runs with stage_run_dir, which folds the data in
+    # (tests/test_fb.py and tests/test_td7.py check that other data gets another folder)
+    for path in ("notebooks/02_fb_pretraining.py", "notebooks/05_td7_oracle.py", "benchmarks/fb_probe.py",
+                 "benchmarks/td7_probe.py"):
+        assert "stage_run_dir(" in (ROOT / path).read_text(), path
 
 
 def test_the_paper_profile_keeps_the_papers_fb_and_td7_settings():

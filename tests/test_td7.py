@@ -296,3 +296,37 @@ def test_identical_runs_write_byte_identical_files(tmp_path):
     td7.save_agent(agents[0], tmp_path / "x.pt")
     td7.save_agent(agents[1], tmp_path / "other_name.pt")
     assert (tmp_path / "x.pt").read_bytes() == (tmp_path / "other_name.pt").read_bytes()
+
+
+def test_stage_runs_and_their_folders():
+    """The td7 stage and td7_probe --stage-run share these: test contexts with their own task, then train."""
+    from cfb_lib import envs
+
+    contexts = {n: envs.Context(n, task=t) for n, t in (("train", None), ("a", "reach_top_left"),
+                                                          ("b", "reach_top_right"))}
+    assert td7.stage_runs(contexts, ["reach_bottom_left"]) == [("a", "reach_top_left"), ("b", "reach_top_right"),
+                                                                 ("train", "reach_bottom_left")]
+    data = random_data()
+    cfg = tiny_cfg(num_steps=10, seed=3)
+    d = td7.stage_run_dir(cfg, "a", "reach_top_left", data, "ckpt")
+    assert d.parent.name == "ckpt" and d.name.startswith("td7_a_reach_top_left_seed3_")
+    assert td7.stage_run_dir(dataclasses.replace(cfg, num_steps=99), "a", "reach_top_left", data, "ckpt") == d
+    assert td7.stage_run_dir(dataclasses.replace(cfg, seed=4), "a", "reach_top_left", data, "ckpt") != d
+    assert td7.stage_run_dir(cfg, "a", "reach_top_left", {**data, "reward": data["reward"] * 2}, "ckpt") != d
+
+
+def test_labelled_arrays_use_the_task_reward():
+    from cfb_lib import data as data_lib, envs, evaluation as ev
+
+    rng = np.random.default_rng(0)
+    n = 50
+    obs = rng.uniform(-0.29, 0.29, (n, 4)).astype(np.float32)
+    act = rng.uniform(-1, 1, (n, 2)).astype(np.float32)
+    ds = data_lib.Dataset(observation=obs, action=act, next_observation=obs, physics=obs.astype(np.float64),
+                          episode=np.zeros(n, np.int32), step=np.arange(n, dtype=np.int32))
+    env = ev.EnvConfig()
+    out = td7.labelled_arrays(ds, "reach_top_left", env)
+    assert sorted(out) == ["action", "next_observation", "observation", "reward"]
+    expected = envs.reward("reach_top_left", obs, act, env.reward, env.dense_margin).astype(np.float32)
+    assert expected.max() > 0  # some labels near the target, so the check sees non-zero rewards
+    np.testing.assert_array_equal(out["reward"], expected)
