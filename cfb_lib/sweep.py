@@ -184,9 +184,10 @@ def sweep(root: str | os.PathLike = ".", address: str | None = None, dry_run: bo
     t0 = time.perf_counter()
 
     def report(event: str = "") -> None:
-        groups = {s: [n for n in order if state[n] == s] for s in ("running", "waiting", "finished", "skipped",
+        # "submitted": handed to Ray, running or queued until Ray has a free CPU for it
+        groups = {s: [n for n in order if state[n] == s] for s in ("submitted", "waiting", "finished", "skipped",
                                                                  "failed", "blocked")}
-        line = " | ".join(f"{s} {len(v)}" + (f" ({', '.join(v)})" if s in ("running", "failed") and v else "")
+        line = " | ".join(f"{s} {len(v)}" + (f" ({', '.join(v)})" if s in ("submitted", "failed") and v else "")
                           for s, v in groups.items() if v)
         print(f"[{time.perf_counter() - t0:7.1f} s] {event + ' · ' if event else ''}{line}", flush=True)
 
@@ -209,8 +210,8 @@ def sweep(root: str | os.PathLike = ".", address: str | None = None, dry_run: bo
                 remove_outs(root, items[n])
                 ref = run_remote.options(num_cpus=items[n].num_cpus, num_gpus=items[n].num_gpus).remote(
                     items[n].cmd, str(root), str(root / log_dir / f"{n}.log"))
-                running[ref], state[n] = n, "running"
-                report(f"{n} started")
+                running[ref], state[n] = n, "submitted"
+                report(f"{n} submitted")
             if not running:
                 break
             done, _ = ray.wait(list(running), num_returns=1, timeout=poll)
