@@ -56,7 +56,7 @@ data:
   exorl_dir: null        # ExORL's point_mass_maze/rnd buffer (a folder inside data/exorl/) as the train dataset
   device: auto
 
-seeds: [0]               # seeds of FB, classifiers and TD7 (the paper: 5; one here to fit the session)
+seeds: [0, 1, 2]         # seeds of FB, classifiers and TD7 (the paper: 5; three on the 2-core CPU)
 train_tasks: [reach_top_left, reach_top_right, reach_bottom_right]  # train-context rows of Table 1
 
 evaluation:

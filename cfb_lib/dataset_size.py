@@ -7,7 +7,7 @@ independent, so they run in worker processes side by side (`run_points`), and ea
 under a hash of everything it reads (settings and the bytes of its input files): an interrupted stage
 resumes with the points it has not done, and changed inputs never reuse an old point.
 
-    python -m cfb_lib.dataset_size [--seeds 1 2] [--workers 2]
+    python -m cfb_lib.dataset_size [--seeds 1 2] [--workers 2] [--reverse]
 
 computes (and caches) the `dataset_size` stage's points from params.yaml ahead of the stage, e.g. beside
 other stages as soon as the seeds' FB models exist; the stage then reads them from the cache.
@@ -19,11 +19,17 @@ import argparse
 import dataclasses
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from cfb_lib import common
 
+if TYPE_CHECKING:
+    from cfb_lib.envs import Context
+    from cfb_lib.evaluation import EnvConfig, EvalConfig
+
 CACHE_VERSION = 1
-"""part of every point's cache key: raise it when the computation of a point changes"""
+"""part of every point's cache key. The key holds the settings and the input files' bytes, not the code:
+raise it when a change to the code changes what a point computes (or delete data/cache/dataset_size/)"""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -31,8 +37,8 @@ class Point:
     """One job of the study and the paths it reads."""
 
     seed: int
-    context: object
-    """the test context (`envs.Context`)"""
+    context: "Context"
+    """the test context"""
     size: int
     """requested |d_c| (capped at the collected size)"""
     train_path: str
@@ -47,10 +53,8 @@ class Settings:
 
     classifiers: dict
     """params.yaml's `classifiers` section (the point's seed is set on top)"""
-    env: object
-    """`evaluation.EnvConfig`"""
-    evaluation: object
-    """`evaluation.EvalConfig`"""
+    env: "EnvConfig"
+    evaluation: "EvalConfig"
     labels: int
     """K, `fb.inference_labels`"""
     delta_r_scale: float
@@ -135,6 +139,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, nargs="+", default=None, help="default: params.yaml's seeds")
     ap.add_argument("--workers", type=int, default=None, help="default: cfb.workers")
+    ap.add_argument("--reverse", action="store_true",
+                    help="from the last point to the first: a second process beside a first meets it in the middle")
     a = ap.parse_args()
     P = config.fill(runtime=None, env=None, contexts=None, evaluation=None, cfb=None, classifiers=None, fb=None,
                     seeds=None)
@@ -145,7 +151,7 @@ def main() -> None:
         raise SystemExit(f"no FB model at {', '.join(missing)}: run its fb stage first (dvc repro fb@<seed>)")
     common.setup_torch(config.from_dict(common.RuntimeConfig, P["runtime"], "runtime"))
     workers = a.workers or config.from_dict(cfb.CFBConfig, P["cfb"], "cfb").workers
-    run_points(points, settings, "data/cache/dataset_size", workers)
+    run_points(points[::-1] if a.reverse else points, settings, "data/cache/dataset_size", workers)
     print(f"{len(points)} points in data/cache/dataset_size", flush=True)
 
 
