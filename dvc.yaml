@@ -181,6 +181,10 @@ stages:
           cache: false
       - figures/cfb_trajectories.pdf:
           cache: false
+      - figures/cfb_true_delta_r_ceiling.png:
+          cache: false
+      - figures/cfb_true_delta_r_ceiling.pdf:
+          cache: false
     metrics:
       - metrics/cfb_returns.json:
           cache: false

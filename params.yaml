@@ -30,6 +30,7 @@ data:
   test_steps: 400000     # transitions in each test context
   n_envs: 32             # environments stepped side by side
   stagger: true          # their episodes start at evenly spread phases (false: lock-step)
+  test_starts: free      # test-context episodes start anywhere in the reachable free space (paper: spawn; docs/deviations.md)
   workers: 2             # collections run side by side, one process and one torch thread each
   seed: 0
   agent: rnd
@@ -122,8 +123,8 @@ cfb:
   ablation_noise: [0.0, 0.1, 1.0]
   ablation_steps: 3000
   ablation_labels: [1000, 10000, 100000]
-  oracle_penalty: 1.0    # diagnostic: Δr from the true test dynamics (not the paper's method)
-  scale_ablation: [0.1, 0.3, 1.0, 3.0]  # delta_r_scale values of the Δr-weight ablation (every test context)
+  oracle_penalties: [1.0, 10.0, 100.0]  # diagnostic ceiling: Δr = -penalty from the true test dynamics (not the paper's method)
+  scale_ablation: [0.1, 0.3, 1.0, 3.0, 10.0, 100.0]  # delta_r_scale values of the Δr-weight ablation (every test context)
   dataset_sizes: [1000, 3000, 10000, 30000, 100000]  # |d_c| of the dataset-size study (stage dataset_size)
   workers: 2             # dataset-size points side by side, one process and one torch thread each
 

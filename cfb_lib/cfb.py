@@ -118,8 +118,9 @@ class CFBConfig:
     """classifier updates of each ablation run"""
     ablation_labels: list[int] = dataclasses.field(default_factory=lambda: [1_000, 10_000, 100_000])
     """numbers of labelled transitions K of the ablation"""
-    oracle_penalty: float = 1.0
-    """diagnostic: Δr = -oracle_penalty on labels the test context's true dynamics forbid (DynamicsOracle)"""
+    oracle_penalties: list[float] = dataclasses.field(default_factory=lambda: [1.0, 10.0, 100.0])
+    """diagnostic ceiling: Δr = -penalty on labels the test context's true dynamics forbid (DynamicsOracle),
+    one CFB evaluation per penalty; the largest one also draws the trajectories"""
     scale_ablation: list[float] = dataclasses.field(default_factory=lambda: [0.1, 0.3, 1.0, 3.0])
     """delta_r_scale values of the Δr-weight ablation in every test context (the paper's method: 1)"""
     dataset_sizes: list[int] = dataclasses.field(default_factory=lambda: [1_000, 3_000, 10_000, 30_000, 100_000])
@@ -136,8 +137,8 @@ class CFBConfig:
             raise ValueError(f"cfb.scale_ablation: every scale must be >= 0, got {self.scale_ablation!r}")
         if self.workers < 1:
             raise ValueError(f"cfb.workers must be >= 1, got {self.workers!r}")
-        if not self.oracle_penalty > 0:
-            raise ValueError(f"cfb.oracle_penalty must be > 0, got {self.oracle_penalty!r}")
+        if not self.oracle_penalties or not all(p > 0 for p in self.oracle_penalties):
+            raise ValueError(f"cfb.oracle_penalties: need one or more penalties > 0, got {self.oracle_penalties!r}")
 
 
 def ablation_context(contexts: dict, name: str):
@@ -304,3 +305,37 @@ def delta_r_check(delta_r: np.ndarray, impossible: np.ndarray, decile: float = 0
         out["auc"] = float((ranks[bad].sum() - n_bad * (n_bad + 1) / 2) / (n_bad * n_ok))
     return out
 
+
+
+def starts_inside_obstacle(context, obs: Any) -> np.ndarray:
+    """[n] True where a transition's start state obs [n, >=2] lies inside one of `context`'s obstacles
+    inflated by the ball radius: a state the test context cannot be in. With MuJoCo's discrete step the
+    contact acts one step after the ball touches a wall, so the transitions an obstacle changes start there."""
+    from cfb_lib import envs
+
+    xy = np.asarray(obs, dtype=np.float64)[:, :2]
+    inside = np.zeros(len(xy), dtype=bool)
+    for box in context.obstacles:
+        inside |= box.contains(xy, envs.BALL_RADIUS)
+    return inside
+
+
+def delta_r_report(delta_r: np.ndarray, impossible: np.ndarray, inside: np.ndarray) -> dict:
+    """`delta_r_check` over all changed labels and split by where they start (inside an obstacle or not),
+    each subset ranked against every unchanged label; plus the mean Δr and mean |Δr| over the unchanged
+    labels (how much Δr moves z where nothing changed) and the mean Δr over the changed ones."""
+    dr = np.asarray(delta_r, dtype=np.float64).reshape(-1)
+    bad, ins = np.asarray(impossible, dtype=bool).reshape(-1), np.asarray(inside, dtype=bool).reshape(-1)
+    if not (dr.shape == bad.shape == ins.shape):
+        raise ValueError(f"delta_r {dr.shape}, impossible {bad.shape} and inside {ins.shape} must have one length")
+    out = {f"{k}": v for k, v in delta_r_check(dr, bad).items()}
+    for name, subset in (("inside", bad & ins), ("outside", bad & ~ins)):
+        keep = subset | ~bad  # this subset of the changed labels against every unchanged one
+        sub = delta_r_check(dr[keep], subset[keep])
+        out.update({f"{name}_n": sub["n_impossible"], f"{name}_auc": sub["auc"],
+                    f"{name}_share_lowest_decile": sub["share_lowest_decile"]})
+    ok = dr[~bad]
+    out.update(mean_delta_r_unchanged=float(ok.mean()) if ok.size else float("nan"),
+               mean_abs_delta_r_unchanged=float(np.abs(ok).mean()) if ok.size else float("nan"),
+               mean_delta_r_changed=float(dr[bad].mean()) if bad.any() else float("nan"))
+    return out

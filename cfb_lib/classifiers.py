@@ -16,6 +16,12 @@ it Δr would not be a log density ratio), so DARC's form above is used. With the
 noise off, Δr equals f_trans[:, 1] - f_trans[:, 0] exactly: the SA head cancels and only matters for
 training. `ContextClassifier.delta_r` still computes it through the log-probabilities.
 
+`delta_r_form: full` reads Δr = log q_trans(test) - log q_trans(train) instead, the log-ratio of the joint
+densities p_test(s, a, s') / p_train(s, a, s') under balanced batches. The residual form subtracts the SA
+log-ratio, so it is unidentified where the test data has no support for (s, a); in MuJoCo's discrete step
+every transition the obstacles change starts inside the (ball-inflated) obstacle, exactly there. The full
+form marks those states instead (docs/cfb_study.md). `trans_input: delta` feeds f_trans (s, a, s' - s).
+
 Input noise and standardisation (a recorded deviation): the paper applies Gaussian noise with σ = 1
 to the classifier inputs. In raw units σ = 1 is about three times the arena's half-width (positions lie in
 ±0.29 m, velocities are ≲ 0.1 m/s), so the noise would wash out the signal and leave near-chance
@@ -72,6 +78,11 @@ class ClassifierConfig:
     """Std of the Gaussian input noise, training only, in standardised units when `standardize` (B.1: 1)."""
     standardize: bool = True
     """Z-score s, a, s' with train-context statistics before the noise (our deviation, see module doc)."""
+    delta_r_form: str = "residual"
+    """Δr read off the classifiers: residual (Eq. 6, DARC: trans log-ratio minus SA log-ratio) or full (the
+    trans log-ratio alone = log p_test(s,a,s') / p_train(s,a,s'); docs/cfb_study.md)"""
+    trans_input: str = "next_state"
+    """What f_trans sees besides (s, a): next_state (s', the paper) or delta (s' - s)."""
     device: str = "auto"
     """Torch device: 'auto' (CUDA when available), 'cpu' or 'cuda'."""
     seed: int = 0
@@ -103,6 +114,21 @@ class ClassifierConfig:
             raise ValueError(f"device must be 'auto', 'cpu' or 'cuda', got {self.device!r}")
         if not isinstance(self.seed, int) or isinstance(self.seed, bool):
             raise ValueError(f"seed must be an integer, got {self.seed!r}")
+        check_form(self.delta_r_form)
+        if self.trans_input not in TRANS_INPUTS:
+            raise ValueError(f"trans_input must be one of {', '.join(TRANS_INPUTS)}, got {self.trans_input!r}")
+
+
+DELTA_R_FORMS = ("residual", "full")
+"""Δr forms: residual = Eq. 6 (DARC); full = the transition classifier's log-ratio without the SA term"""
+TRANS_INPUTS = ("next_state", "delta")
+
+
+def check_form(form: str) -> str:
+    """`form` if it is one of DELTA_R_FORMS, else a ValueError naming the choices."""
+    if form not in DELTA_R_FORMS:
+        raise ValueError(f"delta_r_form must be one of {', '.join(DELTA_R_FORMS)}, got {form!r}")
+    return form
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -174,9 +200,15 @@ class ContextClassifier(nn.Module):
     def noise_std(self) -> float:
         return float(self.config.noise_std)
 
+    def trans_target(self, obs: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
+        """What f_trans sees of the next state [n, obs]: s' or s' - s (`config.trans_input`)."""
+        return next_obs - obs if self.config.trans_input == "delta" else next_obs
+
     @torch.no_grad()
     def set_standardization(self, obs: Any, actions: Any, next_obs: Any) -> None:
-        """Set the z-score statistics from TRAIN-context data (a dimension with ~zero spread keeps std 1)."""
+        """Set the z-score statistics from TRAIN-context data (a dimension with ~zero spread keeps std 1).
+        The `next_obs` buffers hold the statistics of `trans_target` (s' or s' - s)."""
+        next_obs = self.trans_target(_as_tensor(obs, self.device), _as_tensor(next_obs, self.device))
         for name, x in (("obs", obs), ("act", actions), ("next_obs", next_obs)):
             t = _as_tensor(x, self.device).double()
             mean = t.mean(0)
@@ -190,7 +222,7 @@ class ContextClassifier(nn.Module):
         """(f_sa(s,a), f_trans(s,a,s')), each [n, 2]; input noise only in training mode."""
         s = (obs - self.obs_mean) / self.obs_std
         a = (actions - self.act_mean) / self.act_std
-        s2 = (next_obs - self.next_obs_mean) / self.next_obs_std
+        s2 = (self.trans_target(obs, next_obs) - self.next_obs_mean) / self.next_obs_std
         x_sa = torch.cat([s, a], dim=-1)
         x_sas = torch.cat([s, a, s2], dim=-1)
         if self.training and self.noise_std > 0:
@@ -227,18 +259,23 @@ class ContextClassifier(nn.Module):
         finally:
             self.train(was_training)
 
-    def delta_r(self, obs: Any, actions: Any, next_obs: Any, *, batch_size: int = 65_536) -> torch.Tensor:
+    def delta_r(self, obs: Any, actions: Any, next_obs: Any, *, batch_size: int = 65_536,
+                form: str | None = None) -> torch.Tensor:
         """Reward correction Δr(s,a,s') as a float32 CPU Tensor [n]; eval mode, no noise, batched.
 
-        Δr = [log q_trans(test) - log q_trans(train)] - [log q_sa(test) - log q_sa(train)]  (Eq. 6, DARC form).
-        Accepts numpy arrays or tensors of shape [n, obs_dim], [n, action_dim], [n, obs_dim].
+        residual: Δr = [log q_trans(test) - log q_trans(train)] - [log q_sa(test) - log q_sa(train)]
+                  (Eq. 6, DARC form); full: Δr = log q_trans(test) - log q_trans(train).
+        `form` defaults to `config.delta_r_form`. Accepts numpy arrays or tensors of shape [n, obs_dim],
+        [n, action_dim], [n, obs_dim].
         """
+        residual = check_form(form or self.config.delta_r_form) == "residual"
 
         def fn(s, a, s2):
             sa_logits, trans_logits = self(s, a, s2)
             lp_sa = F.log_softmax(sa_logits, dim=-1)
             lp_trans = F.log_softmax(trans_logits, dim=-1)
-            return (lp_trans[:, TEST_LABEL] - lp_trans[:, TRAIN_LABEL]) - (lp_sa[:, TEST_LABEL] - lp_sa[:, TRAIN_LABEL])
+            out = lp_trans[:, TEST_LABEL] - lp_trans[:, TRAIN_LABEL]
+            return out - (lp_sa[:, TEST_LABEL] - lp_sa[:, TRAIN_LABEL]) if residual else out
 
         return self._eval_batched(fn, obs, actions, next_obs, batch_size)
 

@@ -65,6 +65,10 @@ class DataConfig:
     """transitions of the uniform-random coverage baseline per context (-1: the context's budget, 0: off)"""
     stagger: bool = True
     """start the side-by-side environments' episodes at evenly spread phases (False: all in lock-step)"""
+    test_starts: str = "spawn"
+    """episode starts of the test-context collections: spawn (the task's spawn square, the paper's RND
+    protocol) or free (uniform over the context's reachable free space, so the data covers the maze;
+    docs/deviations.md). The train context always starts in the spawn square, as ExORL's RND data does"""
     workers: int = 1
     """collections run side by side in separate processes, one torch thread each (1: in this process)"""
     exorl_dir: str | None = None
@@ -78,6 +82,12 @@ class DataConfig:
                 raise ValueError(f"data.{name} must be positive, got {getattr(self, name)}")
         if self.agent not in ("rnd", "random"):
             raise ValueError(f"data.agent must be 'rnd' or 'random', got {self.agent!r}")
+        if self.test_starts not in envs.STARTS:
+            raise ValueError(f"data.test_starts must be one of {', '.join(envs.STARTS)}, got {self.test_starts!r}")
+
+    def starts_of(self, context: envs.Context) -> str:
+        """Episode starts of `context`'s collection: `test_starts` for a test context, spawn for train."""
+        return "spawn" if context.name == "train" else self.test_starts
 
 
 @dataclasses.dataclass
@@ -287,14 +297,15 @@ def episode_offsets(n_envs: int, stagger: bool) -> np.ndarray:
 
 def collect(context: str | envs.Context, steps: int, n_envs: int = 16, seed: int = 0, agent: str = "rnd",
             rnd_cfg: RNDConfig | None = None, device: str = "auto", progress: bool = True,
-            stagger: bool = True) -> Dataset:
+            stagger: bool = True, starts: str = "spawn") -> Dataset:
     """Reward-free collection of >= `steps` transitions (whole 1000-step episodes) in `context`.
 
     `n_envs` environments step side by side with one batched actor forward; each runs the same number of
     episodes back to back, env i starting `episode_offsets(n_envs, stagger)[i]` steps late. As in URLB, an
     episode enters the replay (and the dataset, in order of completion) only once it is finished, and the
     agent (RND) learns online with one update per `rnd_cfg.update_every` transitions taken. With
-    n_envs = 1 this is URLB's single-environment loop.
+    n_envs = 1 this is URLB's single-environment loop. Episodes start in the spawn square or, with
+    `starts="free"`, anywhere in the context's reachable free space (`envs.STARTS`).
     """
     ctx = envs.get_context(context)
     rnd_cfg = rnd_cfg or RNDConfig()
@@ -305,7 +316,7 @@ def collect(context: str | envs.Context, steps: int, n_envs: int = 16, seed: int
     buf = {k: np.zeros((total, *shape), dtype) for k, (shape, dtype) in SCHEMA.items()}
     ep = {k: np.zeros((n_envs, T, *shape), dtype) for k, (shape, dtype) in SCHEMA.items() if k not in ("episode", "step")}
     rng = np.random.default_rng(seed)
-    venv = envs.VectorEnv(ctx, ctx.task or envs.TASKS[0], n=n_envs, seed=seed * 100_003)
+    venv = envs.VectorEnv(ctx, ctx.task or envs.TASKS[0], n=n_envs, seed=seed * 100_003, starts=starts)
     learner = RNDAgent(rnd_cfg, OBS_DIM, ACTION_DIM, dev, seed) if agent == "rnd" else None
     gen = torch.Generator().manual_seed(seed)
     disc = torch.full((rnd_cfg.batch_size, 1), (rnd_cfg.discount ** rnd_cfg.nstep), device=dev)
@@ -356,6 +367,8 @@ def collect(context: str | envs.Context, steps: int, n_envs: int = 16, seed: int
     meta = {"context": ctx.name, "obstacles": [dataclasses.asdict(b) for b in ctx.obstacles], "seed": seed,
             "agent": agent, "rnd": dataclasses.asdict(rnd_cfg) if learner else None, "steps": total,
             "n_envs": n_envs, "stagger": stagger, "updates": updates, "code_version": code_version()}
+    if starts != "spawn":  # recorded only when not the default, so spawn-start files keep their bytes
+        meta["starts"] = starts
     ds = Dataset(**buf, meta=meta)
     ds.timing = {"seconds": round(time.perf_counter() - t0, 2), **machine_info()}
     return ds
@@ -382,6 +395,9 @@ def collect_cached(context: envs.Context, steps: int, cfg: DataConfig, cache_dir
     key = {"context": dataclasses.asdict(context), "steps": steps, "n_envs": cfg.n_envs, "seed": cfg.seed,
            "agent": agent, "rnd": dataclasses.asdict(cfg.rnd) if agent == "rnd" else None,
            "stagger": cfg.stagger, "collector": COLLECTOR_VERSION}
+    starts = cfg.starts_of(context)
+    if starts != "spawn":  # in the key only when not the default, so spawn-start collections keep their names
+        key["starts"] = starts
     path = Path(cache_dir) / f"{context.name}-{agent}-{common.config_hash(key)}.npz"
     timing_path = path.with_suffix(".json")
     if path.exists():
@@ -391,7 +407,7 @@ def collect_cached(context: envs.Context, steps: int, cfg: DataConfig, cache_dir
             return ds
         except DatasetError as e:  # a corrupt cache entry is re-collected, never trusted
             print(f"ignoring cache entry: {e}")
-    ds = collect(context, steps, cfg.n_envs, cfg.seed, agent, cfg.rnd, cfg.device, progress, cfg.stagger)
+    ds = collect(context, steps, cfg.n_envs, cfg.seed, agent, cfg.rnd, cfg.device, progress, cfg.stagger, starts)
     save_dataset(path, ds)
     common.write_json(timing_path, ds.timing)
     return ds

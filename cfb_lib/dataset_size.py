@@ -27,7 +27,7 @@ if TYPE_CHECKING:
     from cfb_lib.envs import Context
     from cfb_lib.evaluation import EnvConfig, EvalConfig
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2
 """part of every point's cache key. The key holds the settings and the input files' bytes, not the code:
 raise it when a change to the code changes what a point computes (or delete data/cache/dataset_size/)"""
 
@@ -78,7 +78,7 @@ def run_point(point: Point, s: Settings) -> dict:
                     evc.rollouts, evc.eval_seed, env.reward, env.dense_margin)
     records = [{**rec, "size": size} for rec in ev.return_records("CFB", ctx.name, ctx.task, point.seed, r)]
     check = {"seed": point.seed, "context": ctx.name, "size": size, "heldout_acc_trans": m["heldout_acc_trans"],
-             **cfb.delta_r_check(dr, impossible)}
+             **cfb.delta_r_report(dr, impossible, cfb.starts_inside_obstacle(point.context, lab.observation))}
     return {"size": size, "records": records, "check": check}
 
 

@@ -43,6 +43,10 @@ REWARDS = ("dense", "sparse", "linear")
 SPARSE_BOUND = 0.015  # ExORL: reward 1 inside a 1.5 cm ball around the target
 SPARSE_MARGIN = 0.015  # ExORL's gaussian margin
 DEFAULT_DENSE_MARGIN = 0.05  # our dense reward: same tolerance, wider margin (see docs/deviations.md)
+STARTS = ("spawn", "free")
+"""episode starts: `spawn` = the task's spawn square (ExORL, evaluation); `free` = uniform over the context's
+reachable free space (a collection protocol for test-context data that covers the maze)"""
+FREE_START_CELL = 0.01  # grid (m) of the reachability check of free starts
 
 
 @dataclasses.dataclass(frozen=True)
@@ -293,19 +297,29 @@ class MazeReach(base.Task):
     """
 
     def __init__(self, context: Context, task: str, reward_kind: str = "dense",
-                 margin: float = DEFAULT_DENSE_MARGIN, random=None):
+                 margin: float = DEFAULT_DENSE_MARGIN, random=None, starts: str = "spawn"):
         if reward_kind not in REWARDS:
             raise ValueError(f"unknown reward {reward_kind!r} (rewards: {', '.join(REWARDS)})")
         self.context, self.task_name = context, check_task(task)
         self.reward_kind, self.margin = reward_kind, margin
+        self.starts = check_starts(starts)
+        # [ny, nx] reachable cells of the free starts (a start must not sit in a region sealed off by obstacles)
+        self._reach = reachable_mask(context, FREE_START_CELL) if starts == "free" else None
         super().__init__(random=random)
 
     def sample_spawn(self) -> np.ndarray:
+        """The ball's start position [2]: uniform in the spawn square, or over the reachable free space."""
         for _ in range(10_000):
-            xy = self.random.uniform(SPAWN_LOW, SPAWN_HIGH)
-            if self.context.spawn_free_mask(xy[None])[0]:
-                return xy
-        raise RuntimeError(f"context {self.context.name!r}: no free spawn found in 10,000 draws")
+            if self.starts == "spawn":
+                xy = self.random.uniform(SPAWN_LOW, SPAWN_HIGH)
+                if self.context.spawn_free_mask(xy[None])[0]:
+                    return xy
+            else:
+                xy = self.random.uniform(-JOINT_RANGE, JOINT_RANGE, size=2)
+                iy, ix = cells_of(xy[None], FREE_START_CELL)
+                if self.context.free_mask(xy[None])[0] and self._reach[iy[0], ix[0]]:
+                    return xy
+        raise RuntimeError(f"context {self.context.name!r}: no free {self.starts} start found in 10,000 draws")
 
     def initialize_episode(self, physics) -> None:
         physics.data.qpos[:] = self.sample_spawn()
@@ -320,14 +334,25 @@ class MazeReach(base.Task):
         return float(reward(self.task_name, physics.data.qpos, physics.control(), self.reward_kind, self.margin))
 
 
+def check_starts(starts: str) -> str:
+    """`starts` if it is one of STARTS, else a ValueError naming the choices."""
+    if starts not in STARTS:
+        raise ValueError(f"unknown episode starts {starts!r} (choices: {', '.join(STARTS)})")
+    return starts
+
+
 def make(context: str | Context = "train", task: str = "reach_top_left", seed: int = 0,
-         reward: str = "dense", margin: float = DEFAULT_DENSE_MARGIN, params: dict | None = None
-         ) -> control.Environment:
-    """A dm_control Environment for (context, task); observation {"observations": float32[4] = x, y, vx, vy}."""
+         reward: str = "dense", margin: float = DEFAULT_DENSE_MARGIN, params: dict | None = None,
+         starts: str = "spawn") -> control.Environment:
+    """A dm_control Environment for (context, task); observation {"observations": float32[4] = x, y, vx, vy}.
+
+    Episodes start at rest in the spawn square (`starts="spawn"`, ExORL's and every evaluation's) or
+    uniformly over the context's reachable free space (`"free"`, for collecting covering test-context data).
+    """
     ctx = get_context(context, params)
     physics = mujoco.Physics.from_xml_string(make_xml(ctx, task))
     return control.Environment(
-        physics, MazeReach(ctx, task, reward, margin, random=seed),
+        physics, MazeReach(ctx, task, reward, margin, random=seed, starts=starts),
         time_limit=EPISODE_STEPS * TIMESTEP,
     )
 
@@ -343,10 +368,11 @@ class VectorEnv:
     """
 
     def __init__(self, context: str | Context, task: str = "reach_top_left", n: int = 8, seed: int = 0,
-                 reward: str = "dense", margin: float = DEFAULT_DENSE_MARGIN, params: dict | None = None):
+                 reward: str = "dense", margin: float = DEFAULT_DENSE_MARGIN, params: dict | None = None,
+                 starts: str = "spawn"):
         ctx = get_context(context, params)
         self.context, self.task, self.reward_kind, self.margin = ctx, task, reward, margin
-        self.envs = [make(ctx, task, seed=seed + i, reward=reward, margin=margin) for i in range(n)]
+        self.envs = [make(ctx, task, seed=seed + i, reward=reward, margin=margin, starts=starts) for i in range(n)]
         self.t = 0
 
     def __len__(self) -> int:
@@ -380,7 +406,7 @@ class VectorEnv:
         return np.stack([e.physics.get_state() for e in chosen])
 
     def reset_some(self, idx: Sequence[int]) -> np.ndarray:
-        """Reset only the environments `idx` (each one's own seeded spawn): their observations [k, 4]."""
+        """Reset only the environments `idx` (each one's own seeded start): their observations [k, 4]."""
         for i in idx:
             self.envs[i].reset()
         return self._obs_of(idx)

@@ -120,6 +120,13 @@ if not own["straight loses >= half"].all():
 # the result does not depend on how many run at once). The train dataset can instead be ExORL's own RND
 # buffer (`data.exorl_dir`), when it is on disk. Finished collections are cached, so an interrupted stage
 # resumes with the contexts still missing.
+#
+# Where episodes start (`data.test_starts`): the train context always starts in the spawn square, as
+# ExORL's RND data does. The paper also runs RND from the task's spawn in the test contexts (`spawn`, the
+# `paper` profile); at our budget that data stays trapped near the spawn (dense coverage 0.37 / 0.59 / 0.75),
+# and the classifiers then learn the test data's state density instead of its dynamics. The default profile
+# starts each test-context episode anywhere in the context's reachable free space (`free`), so that the
+# test data covers the maze (docs/deviations.md, docs/cfb_study.md).
 
 # %%
 jobs = [(ctx, CFG.train_steps if ctx.name == "train" else CFG.test_steps, None) for ctx in CONTEXTS.values()
@@ -214,6 +221,7 @@ metrics = {
     "calibration": {f"{r_['context']}/{r_['task']}": {k: round(v, 1) for k, v in r_.items() if k.startswith(("planner", "straight"))}
                     for r_ in calib.to_dict("records")},
     "agent": CFG.agent,
+    "test_starts": CFG.test_starts,
     "train_source": "exorl" if CFG.exorl_dir else CFG.agent,
 }
 common.write_json("metrics/data.json", metrics)

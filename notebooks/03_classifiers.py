@@ -111,14 +111,18 @@ plt.show()
 # (s, a) in the test context's physics and flags the labels whose recorded s' does not follow. For the
 # 10,000 z-inference labels (the same labels FB uses for this seed), we report the share of the impossible
 # ones that Δr ranks in its lowest decile (chance: 0.1) and the probability that an impossible label gets
-# a lower Δr than a possible one (AUC; chance: 0.5).
+# a lower Δr than a possible one (AUC; chance: 0.5). In MuJoCo's discrete step an obstacle's contact acts
+# one step after the ball touches it, so the changed labels start inside the ball-inflated obstacle, a
+# region the test data cannot visit: both numbers are also given for the changed labels that start inside
+# an obstacle and for the rest (`cfb.delta_r_report`), beside the mean |Δr| over the unchanged labels
+# (what Δr changes where nothing changed). Δr is read in the configured form (`classifiers.delta_r_form`).
 
 # %%
 check = {}
 for ctx in TEST:
     dr = clfs[ctx.name].delta_r(labels.observation, labels.action, labels.next_observation).numpy()
     bad = cfb.DynamicsOracle(ctx).changed(labels.observation, labels.action, labels.next_observation)
-    check[ctx.name] = cfb.delta_r_check(dr, bad)
+    check[ctx.name] = cfb.delta_r_report(dr, bad, cfb.starts_inside_obstacle(ctx, labels.observation))
     summary[ctx.name]["delta_r_check"] = check[ctx.name]
 pd.DataFrame(check).T
 

@@ -50,8 +50,9 @@ TEST = [c for c in CONTEXTS.values() if c.name != "train"]
 TRAIN = data.load_dataset("data/datasets/train.npz")
 models = {s: fb_lib.load_model(f"data/models/fb/seed{s}.pt") for s in SEEDS}
 clfs = {(c.name, s): clf_lib.load_classifier(f"data/models/clf/seed{s}/{c.name}.pt") for c in TEST for s in SEEDS}
-# diagnostic beyond the paper: Δr from each test context's true dynamics (see the last section)
-oracles = {c.name: cfb_lib.DynamicsOracle(c, CFB.oracle_penalty) for c in TEST}
+# diagnostic beyond the paper: Δr from each test context's true dynamics at each penalty (see the last sections)
+oracles = {(c.name, p): cfb_lib.DynamicsOracle(c, p) for c in TEST for p in CFB.oracle_penalties}
+TRAJ_PENALTY = max(CFB.oracle_penalties)  # the trajectories show CFB with the true Δr at the largest penalty
 
 
 K = config.from_dict(fb_lib.FBConfig, P["fb"], "fb").inference_labels
@@ -83,7 +84,7 @@ summary = returns.groupby(["context", "task", "method"])["return"].agg(
 summary.round(1)
 
 # %% [markdown]
-# ## Trajectories of FB, CFB, and CFB with the true Δr (seed 0, 5 spawns)
+# ## Trajectories of FB, CFB, and CFB with the true Δr (seed 0, 5 spawns; the largest `cfb.oracle_penalties`)
 
 # %%
 fig, axes = plt.subplots(1, len(TEST), figsize=(3.1 * len(TEST), 3.1))
@@ -91,7 +92,7 @@ s0 = SEEDS[0]
 for ax, ctx in zip(np.atleast_1d(axes), TEST):
     plots.draw_maze(ax, ctx, ctx.task, title=f"{plots.context_title(ctx.name)} ({ctx.task})")
     for name, clf, color in (("FB", None, "#e67e22"), ("CFB", clfs[(ctx.name, s0)], "#8e44ad"),
-                             ("CFB, true Δr", oracles[ctx.name], "#27ae60")):
+                             (f"CFB, true Δr ×{TRAJ_PENALTY:g}", oracles[(ctx.name, TRAJ_PENALTY)], "#27ae60")):
         out = ev.rollout(policy(s0, ctx.task, clf), ctx, ctx.task, 5, EVAL.eval_seed, ENV.reward, ENV.dense_margin,
                          record=True)
         plots.trajectories(ax, out["obs"][..., :2], color, label=f"{name} ({out['returns'].mean():.0f})")
@@ -133,26 +134,32 @@ ablation.round(3)
 # ## Diagnostic beyond the paper: Δr from the true dynamics
 #
 # `cfb_lib.cfb.DynamicsOracle` replays each label's (s, a) in the test context's own physics and sets
-# Δr = −`cfb.oracle_penalty` where the recorded s' cannot happen there (the ball touches or sits inside the
-# new obstacle), 0 elsewhere. CFB with this Δr shows what the FB model can do when Δr is right; the gap to
-# CFB with the classifiers is the classifiers' share of the error. It is not the paper's method (it needs
-# the test simulator) and is not in Table 1.
+# Δr = −penalty where the recorded s' cannot happen there (the ball touches or sits inside the new
+# obstacle), 0 elsewhere. CFB with this Δr shows what the FB model can do when Δr is right; the gap to CFB
+# with the classifiers is the classifiers' share of the error. The penalty matters: about 10 steps inside a
+# bar cost 10 at penalty 1, while a detour round an obstacle costs 100 or more steps of reward, so a small
+# penalty leaves the straight route optimal. `cfb.oracle_penalties` spans that range. It is not the paper's
+# method (it needs the test simulator) and is not in Table 1.
 
 # %%
-oracle_rows = []
+oracle_rows, oracle_returns = [], []
 for s in SEEDS:
     lab = LABELS[s]
     for ctx in TEST:
-        flagged = oracles[ctx.name].changed(lab.observation, lab.action, lab.next_observation)
-        r = ev.evaluate(policy(s, ctx.task, oracles[ctx.name]), ctx, ctx.task, EVAL.rollouts, EVAL.eval_seed,
-                        ENV.reward, ENV.dense_margin)
+        flagged = oracles[(ctx.name, TRAJ_PENALTY)].changed(lab.observation, lab.action, lab.next_observation)
         mine = returns[(returns.seed == s) & (returns.context == ctx.name)]
-        oracle_rows.append({"seed": s, "context": ctx.name, "task": ctx.task, "flagged_labels": int(flagged.sum()),
-                            "fb_iqm": ev.iqm(mine[mine.method == "FB"]["return"]),
-                            "cfb_iqm": ev.iqm(mine[mine.method == "CFB"]["return"]),
-                            "cfb_true_delta_r_iqm": ev.iqm(r)})
+        for pen in CFB.oracle_penalties:
+            r = ev.evaluate(policy(s, ctx.task, oracles[(ctx.name, pen)]), ctx, ctx.task, EVAL.rollouts,
+                            EVAL.eval_seed, ENV.reward, ENV.dense_margin)
+            oracle_returns += [{**rec, "penalty": pen} for rec in
+                               ev.return_records("CFB, true Δr", ctx.name, ctx.task, s, r)]
+            oracle_rows.append({"seed": s, "context": ctx.name, "task": ctx.task, "penalty": pen,
+                                "flagged_labels": int(flagged.sum()),
+                                "fb_iqm": ev.iqm(mine[mine.method == "FB"]["return"]),
+                                "cfb_iqm": ev.iqm(mine[mine.method == "CFB"]["return"]),
+                                "cfb_true_delta_r_iqm": ev.iqm(r)})
 oracle_table = pd.DataFrame(oracle_rows)
-oracle_table.round(1)
+oracle_table.pivot_table(index=["context", "seed"], columns="penalty", values="cfb_true_delta_r_iqm").round(1)
 
 # %% [markdown]
 # ## Δr against the task reward in Eq. 3
@@ -188,6 +195,33 @@ scale_table.insert(0, "FB (scale 0)", fb_ref.reindex(scale_table.index))
 scale_table.round(1)
 
 # %%
+# %% [markdown]
+# ## The ceiling: CFB with the true Δr at each penalty, and with the classifiers' Δr at the same scales
+#
+# IQM over seeds × rollouts per context. FB is the flat reference (scale 0); the green curve is what the FB
+# model can do with a perfect Δr of that size, the purple one what it does with the classifiers' Δr scaled
+# by the same factor (`cfb.scale_ablation`).
+
+# %%
+true_iqm = pd.DataFrame(oracle_returns).groupby(["context", "penalty"])["return"].agg(ev.iqm).unstack("penalty")
+fig, axes = plt.subplots(1, len(TEST), figsize=(3.3 * len(TEST), 3.0), sharey=True)
+for ax, ctx in zip(np.atleast_1d(axes), TEST):
+    ax.axhline(fb_ref.get(ctx.name, np.nan), color="#e67e22", lw=1.5, label="FB (no Δr)")
+    ax.plot(true_iqm.columns, true_iqm.loc[ctx.name], "o-", color="#27ae60", label="CFB, true Δr (penalty)")
+    ax.plot(scale_table.columns[1:], scale_table.loc[ctx.name].iloc[1:], "s--", color="#8e44ad",
+            label="CFB, classifiers' Δr (scale)")
+    ax.set_xscale("log")
+    ax.set_xlabel("penalty / Δr scale")
+    ax.set_title(f"{plots.context_title(ctx.name)} ({ctx.task})", fontsize=9)
+    ax.grid(alpha=0.3)
+np.atleast_1d(axes)[0].set_ylabel(f"IQM return ({len(SEEDS)} seeds × {EVAL.rollouts} rollouts)")
+np.atleast_1d(axes)[0].legend(fontsize=7)
+fig.tight_layout()
+plots.savefig(fig, "cfb_true_delta_r_ceiling")
+plt.show()
+true_iqm.round(1)
+
+# %%
 common.write_json("metrics/cfb_delta_r_weight.json", {
     "weights": delta_r_weight.to_dict("records"), "scale_returns": scale_rows, "scales": CFB.scale_ablation,
     "iqm": {ctx: {str(k): float(v) for k, v in row.items()} for ctx, row in scale_table.iterrows()}})
@@ -196,4 +230,6 @@ common.write_json("metrics/cfb_delta_r_weight.json", {
 common.write_json("metrics/cfb_returns.json", {"returns": records, "seeds": SEEDS, "rollouts": EVAL.rollouts})
 common.write_json("metrics/cfb_ablation.json", {"context": actx.name, "rows": ablation.to_dict("records"),
                                                 "true_delta_r": oracle_table.to_dict("records"),
-                                                "oracle_penalty": CFB.oracle_penalty})
+                                                "true_delta_r_iqm": {c: {str(k): float(v) for k, v in row.items()}
+                                                                     for c, row in true_iqm.iterrows()},
+                                                "oracle_penalties": CFB.oracle_penalties})

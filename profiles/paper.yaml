@@ -4,6 +4,7 @@ data:
   test_steps: 5000000    # "an RND agent for 5 million timesteps" (Appendix A.2)
   n_envs: 1              # URLB's single-environment loop
   workers: 1
+  test_starts: spawn     # RND from the task's spawn, as the paper (Appendix A.2)
   rnd: {hidden: 1024, rnd_hidden: 1024, rnd_rep_dim: 512, batch_size: 1024, update_every: 2, seed_steps: 4000}
 seeds: [0, 1, 2, 3, 4]
 runtime: {threads: 0}    # every core for one big stage at a time

@@ -258,3 +258,32 @@ def test_actor_saturation_tells_a_corner_actor_from_a_graded_one():
     assert cfb.actor_saturation(Const(-1.0), zs) == 1.0
     assert cfb.actor_saturation(Const(0.5), zs) == 0.0
     assert cfb.actor_saturation(Graded(), zs) == 0.0
+
+
+def test_starts_inside_obstacle_and_delta_r_report_split():
+    from cfb_lib import envs
+
+    top_left = envs.get_context("top_left")  # vertical bar x in [-0.18, -0.16], y in [0.17, 0.30]
+    obs = np.array([[-0.17, 0.24, 0, 0], [-0.1895, 0.25, 0, 0], [-0.195, 0.25, 0, 0], [0.1, -0.1, 0, 0]])
+    # inside the bar; 0.95 cm from it (< ball radius); 1.5 cm away; far away
+    assert cfb.starts_inside_obstacle(top_left, obs).tolist() == [True, True, False, False]
+    assert not cfb.starts_inside_obstacle(envs.get_context("train"), obs).any()
+    dr = np.array([-5.0, -4.0, 0.0, 0.1, 0.2, 0.3, -0.2, 0.0])
+    bad = np.array([True, True, True, False, False, False, False, False])
+    inside = np.array([True, True, False, False, False, False, False, False])
+    out = cfb.delta_r_report(dr, bad, inside)
+    assert out["inside_n"] == 2 and out["inside_auc"] == 1.0  # both rank below every unchanged label
+    assert out["outside_n"] == 1 and out["outside_auc"] == pytest.approx((3 + 0.5) / 5)  # 0.0 beats 0.1-0.3, ties 0.0
+    assert out["auc"] == pytest.approx((5 + 5 + 3.5) / 15)
+    assert out["mean_abs_delta_r_unchanged"] == pytest.approx(0.16)
+    assert out["mean_delta_r_unchanged"] == pytest.approx(0.08)
+    assert out["mean_delta_r_changed"] == pytest.approx(-3.0)
+    with pytest.raises(ValueError, match="one length"):
+        cfb.delta_r_report(dr, bad, inside[:3])
+
+
+def test_cfb_config_needs_positive_oracle_penalties():
+    assert cfb.CFBConfig().oracle_penalties == [1.0, 10.0, 100.0]
+    for bad in ([], [1.0, 0.0]):
+        with pytest.raises(ValueError, match="oracle_penalties"):
+            cfb.CFBConfig(oracle_penalties=bad)

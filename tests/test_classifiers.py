@@ -284,3 +284,51 @@ def test_config_unknown_key_and_bad_values():
         ClassifierConfig(lr=0.0)
     cfg = from_dict(ClassifierConfig, {"num_steps": 1e4, "lr": 1e-3}, "classifier")
     assert cfg.num_steps == 10_000 and cfg.lr == 1e-3
+
+
+def test_full_form_is_the_transition_log_ratio_and_residual_subtracts_the_sa_term(trans_clf, trans_data):
+    clf, _ = trans_clf
+    s, a, s2 = _rows(trans_data[1], 400)
+    with torch.no_grad():
+        f_sa, f_trans = clf.raw_logits(*(torch.as_tensor(x) for x in (s, a, s2)))
+    sa_ratio = f_sa[:, TEST_LABEL] - f_sa[:, TRAIN_LABEL]
+    full = clf.delta_r(s, a, s2, form="full")
+    residual = clf.delta_r(s, a, s2, form="residual")
+    assert torch.allclose(full, f_trans[:, TEST_LABEL] - f_trans[:, TRAIN_LABEL] + sa_ratio, atol=1e-4)
+    assert torch.allclose(full - residual, sa_ratio, atol=1e-4)
+    assert sa_ratio.abs().max() > 1e-3  # the two forms differ, so the identities can fail
+    assert torch.equal(clf.delta_r(s, a, s2), residual)  # the config's default form is the paper's
+    with pytest.raises(ValueError, match="delta_r_form"):
+        clf.delta_r(s, a, s2, form="joint")
+
+
+def test_full_form_marks_states_the_test_data_never_visits():
+    """Same dynamics everywhere, but the test context never visits x < 0 (an obstacle's region): the full Δr
+    marks those (s, a) as unlikely; the residual Δr is a transition ratio, unidentified there (whatever the
+    networks extrapolate), and much less negative."""
+    rng = np.random.default_rng(1)
+    train, test = sa_toy(4000, rng, False), sa_toy(4000, rng, False)
+    keep = test["observation"][:, 0] >= 0
+    test = {k: v[keep] for k, v in test.items()}
+    clf, _ = train_classifiers(ClassifierConfig(**FAST, noise_std=0.0), train, test, progress=False)
+    probe = sa_toy(1000, np.random.default_rng(2), False)
+    outside = probe["observation"][:, 0] < -0.2
+    full, residual = (clf.delta_r(*_rows(probe), form=f).numpy() for f in ("full", "residual"))
+    assert full[outside].mean() < -8.0 and abs(np.median(full[~outside])) < 1.0
+    assert full[outside].mean() < residual[outside].mean() - 5.0
+
+
+def test_delta_trans_input_standardises_the_displacement(trans_data):
+    cfg = ClassifierConfig(**{**FAST, "num_steps": 50}, noise_std=0.0, trans_input="delta")
+    clf, _ = train_classifiers(cfg, *trans_data, progress=False, heldout_fraction=0.0)
+    s, a, s2 = _rows(trans_data[0])
+    np.testing.assert_allclose(clf.next_obs_mean.numpy(), (s2 - s).mean(0), atol=1e-5)
+    np.testing.assert_allclose(clf.next_obs_std.numpy()[:2], (s2 - s)[:, :2].std(0), rtol=1e-4)
+    # f_trans sees (s, a, s' - s): shifting s and s' together leaves its standardised displacement input alone
+    with torch.no_grad():
+        x = [torch.as_tensor(v) for v in (s[:5], a[:5], s2[:5])]
+        seen = (clf.trans_target(x[0], x[2]) - clf.next_obs_mean) / clf.next_obs_std
+        shifted = (clf.trans_target(x[0] + 1, x[2] + 1) - clf.next_obs_mean) / clf.next_obs_std
+    assert torch.allclose(seen, shifted, atol=1e-5)
+    with pytest.raises(ValueError, match="trans_input"):
+        ClassifierConfig(trans_input="s_prime")

@@ -232,3 +232,21 @@ def test_collect_many_in_workers_equals_serial(tmp_path):
             np.testing.assert_array_equal(getattr(s, k), getattr(p, k))
         assert p.timing["torch_threads"] == 1
     assert serial[2].meta["agent"] == "random" and serial[1].meta["context"] == "top_left"
+
+
+def test_test_starts_apply_to_test_contexts_only_and_keep_spawn_collections_unchanged(tmp_path):
+    spawn_cfg = data.DataConfig(n_envs=2, seed=0, agent="random")
+    free_cfg = dataclasses.replace(spawn_cfg, test_starts="free")
+    train, top_left = envs.get_context("train"), envs.get_context("top_left")
+    assert free_cfg.starts_of(train) == "spawn" and free_cfg.starts_of(top_left) == "free"
+    a = data.collect_cached(train, 2000, spawn_cfg, tmp_path, progress=False)
+    b = data.collect_cached(train, 2000, free_cfg, tmp_path, progress=False)  # the train context: same file
+    assert len(list(tmp_path.glob("train-*.npz"))) == 1 and a.meta == b.meta and "starts" not in a.meta
+    spawn = data.collect_cached(top_left, 2000, spawn_cfg, tmp_path, progress=False)
+    free = data.collect_cached(top_left, 2000, free_cfg, tmp_path, progress=False)
+    assert len(list(tmp_path.glob("top_left-*.npz"))) == 2 and free.meta["starts"] == "free"
+    first = free.observation[free.step == 0][:, :2]  # episode starts
+    assert ((spawn.observation[spawn.step == 0][:, :2] >= envs.SPAWN_LOW).all())
+    assert not ((first >= envs.SPAWN_LOW) & (first <= envs.SPAWN_HIGH)).all(axis=1).all()
+    with pytest.raises(ValueError, match="test_starts"):
+        data.DataConfig(test_starts="random")

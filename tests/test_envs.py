@@ -215,3 +215,27 @@ def test_vector_env_equals_dm_control_environment_step():
         assert ts.last()
         np.testing.assert_array_equal(np.array(obs)[:, i], np.array(ref))
         np.testing.assert_allclose(np.array(rews)[:, i], ref_r, rtol=1e-4, atol=1e-12)
+
+
+def test_free_starts_cover_the_reachable_free_space_and_spawn_starts_are_unchanged():
+    ctx = envs.get_context("top_middle")
+    reach = envs.reachable_mask(ctx, envs.FREE_START_CELL)
+    task = envs.MazeReach(ctx, "reach_top_right", random=3, starts="free")
+    xy = np.stack([task.sample_spawn() for _ in range(400)])
+    assert ctx.free_mask(xy).all()
+    iy, ix = envs.cells_of(xy, envs.FREE_START_CELL)
+    assert reach[iy, ix].all()
+    rooms = np.bincount((xy[:, 1] < 0) * 2 + (xy[:, 0] >= 0), minlength=4) / len(xy)
+    assert (rooms > 0.15).all()  # every room gets starts, not only the spawn's
+    # the default stays the spawn square, drawn exactly as before (evaluation spawns do not move)
+    a, b = envs.MazeReach(ctx, "reach_top_right", random=3), envs.MazeReach(ctx, "reach_top_right", random=3)
+    p = np.stack([a.sample_spawn() for _ in range(20)])
+    assert ((p >= envs.SPAWN_LOW) & (p <= envs.SPAWN_HIGH)).all()
+    rs = np.random.RandomState(3)
+    np.testing.assert_array_equal(p[0], rs.uniform(envs.SPAWN_LOW, envs.SPAWN_HIGH))
+    np.testing.assert_array_equal(b.sample_spawn(), p[0])
+    env = envs.make(ctx, "reach_top_right", seed=5, starts="free")
+    obs = env.reset().observation["observations"]
+    assert ctx.free_mask(obs[None, :2]).all() and np.all(obs[2:] == 0)
+    with pytest.raises(ValueError, match="episode starts"):
+        envs.make(ctx, "reach_top_right", starts="anywhere")
