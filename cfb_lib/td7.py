@@ -27,6 +27,13 @@ Deviations from the reference (all recorded in the report of the artifact):
   the values are the reference's: the range is the min / max of ALL targets seen so far, never reset,
   and it becomes active at the next target update (until the first one it is [0, 0]).
 
+Speed (the same numbers up to float rounding; `benchmarks/td7_update.py --baseline-rev` times the change):
+fused Adam, stepped through `adam_step` on gradients from torch.autograd.grad, with one call for the
+encoder and the critic (nothing between the encoder's gradient and the critic's step reads the live
+encoder); AvgL1Norm with a hand-written backward; layers on concatenated inputs as sums of per-input
+products (`_linear_cat`: no input gradient for the frozen z_s, z_sa); ELU in place, and without gradients
+as max(x, exp(min(x, 0)) - 1) instead of the costlier expm1.
+
 Randomness (initialisation, batches, target-policy noise) comes from the seed and a checkpointed
 torch.Generator, so an interrupted and resumed `train` ends with exactly the parameters of an
 uninterrupted run on the same device.
@@ -47,6 +54,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.optim.adam import adam as adam_fn
 from tqdm.auto import tqdm
 
 from cfb_lib import common
@@ -159,11 +167,57 @@ class TD7Config:
 
 
 def avg_l1_norm(x: Tensor, eps: float = 1e-8) -> Tensor:
-    """AvgL1Norm: x / max(mean |x| over the last dim, eps)."""
-    return x / x.abs().mean(-1, keepdim=True).clamp(min=eps)
+    """AvgL1Norm: x / max(mean |x| over the last dim, eps); with gradients through `_AvgL1Norm`."""
+    if torch.is_grad_enabled() and x.requires_grad:
+        return _AvgL1Norm.apply(x, eps)
+    return x / x.abs().mean(-1, keepdim=True).clamp_(min=eps)
+
+
+class _AvgL1Norm(torch.autograd.Function):
+    """y = x / m, m = max(mean|x|, eps) over the last dim, with the backward in 5 passes over x instead of
+    autograd's ~9 for the composite (div, mul, neg, sgn, ...; ~0.2 ms at [256, 128] in an update):
+    dL/dx = (g - sign(x)·mean(g·y)) / m, the second term dropped where the clamp is active."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, eps: float) -> Tensor:
+        m = x.abs().mean(-1, keepdim=True)  # [..., 1]
+        active = m >= eps  # where the clamp passes the gradient (as torch's clamp backward)
+        m = m.clamp_(min=eps)
+        y = x / m
+        ctx.save_for_backward(y, m, active)
+        return y
+
+    @staticmethod
+    def backward(ctx, g: Tensor) -> tuple[Tensor, None]:
+        y, m, active = ctx.saved_tensors
+        c = (g * y).mean(-1, keepdim=True).mul_(active)  # [..., 1]
+        return torch.addcmul(g, y.sign(), c, value=-1.0).div_(m), None
 
 
 AvgL1Norm = avg_l1_norm  # the reference's name
+
+
+def _elu(x: Tensor) -> Tensor:
+    """ELU of a fresh layer output, in place. With gradients: `F.elu_` (its backward uses the output).
+    Without (targets, fixed encoders): max(x, exp(min(x, 0)) - 1), which is ELU (expm1(x) >= x) in four
+    cheap passes: the vectorised expm1 costs ~2x as much. It differs from expm1 by float rounding only
+    (exp(x) - 1 is exact for x in [-ln 2, 0]; |error| <= 6e-8 overall)."""
+    if torch.is_grad_enabled():
+        return F.elu(x, inplace=True)
+    e = torch.clamp(x, max=0.0).exp_().sub_(1.0)
+    return torch.maximum(x, e, out=x)
+
+
+def _linear_cat(layer: nn.Linear, xs: list[Tensor]) -> Tensor:
+    """layer(torch.cat(xs, 1)) as a sum of one product per input, x_i·W_iᵀ (W split by columns): no
+    concatenated copy, and the backward pass computes input gradients only for the inputs that need them
+    (a single product computes the gradient of the whole concatenation, e.g. 2/3 of it wasted in the
+    critic's first layer, whose z_sa and z_s come from the frozen encoder)."""
+    ws = layer.weight.split([x.shape[1] for x in xs], 1)
+    out = F.linear(xs[-1], ws[-1], layer.bias)  # [B, out]
+    for x, w in zip(xs[:-1], ws[:-1]):
+        out = out.addmm_(x, w.t())  # in place: the product's backward does not need its output
+    return out
 
 
 def lap_huber(td: Tensor, min_priority: float = 1.0) -> Tensor:
@@ -371,11 +425,11 @@ class Encoder(nn.Module):
 
     def zs(self, s: Tensor) -> Tensor:
         """[B, obs] -> z_s [B, zs_dim]."""
-        return avg_l1_norm(self.zs3(F.elu(self.zs2(F.elu(self.zs1(s))))))
+        return avg_l1_norm(self.zs3(_elu(self.zs2(_elu(self.zs1(s))))))
 
     def zsa(self, zs: Tensor, a: Tensor) -> Tensor:
         """z_s [B, zs_dim], a [B, act] -> z_sa [B, zs_dim]."""
-        return self.zsa3(F.elu(self.zsa2(F.elu(self.zsa1(torch.cat([zs, a], 1))))))
+        return self.zsa3(_elu(self.zsa2(_elu(_linear_cat(self.zsa1, [zs, a])))))
 
 
 class _CriticHead(nn.Module):
@@ -385,9 +439,10 @@ class _CriticHead(nn.Module):
         self.l1, self.l2, self.l3 = (nn.Linear(2 * zs_dim + hidden, hidden), nn.Linear(hidden, hidden),
                                      nn.Linear(hidden, 1))
 
-    def forward(self, sa: Tensor, emb: Tensor) -> Tensor:
-        h = torch.cat([avg_l1_norm(self.embed(sa)), emb], 1)  # [B, hidden + 2·zs_dim]
-        return self.l3(F.elu(self.l2(F.elu(self.l1(h)))))  # [B, 1]
+    def forward(self, sa: Tensor, zsa: Tensor, zs: Tensor) -> Tensor:
+        """sa [B, obs + act], z_sa, z_s [B, zs_dim] -> [B, 1]."""
+        h = _linear_cat(self.l1, [avg_l1_norm(self.embed(sa)), zsa, zs])  # [B, hidden]
+        return self.l3(_elu(self.l2(_elu(h))))
 
 
 class Critic(nn.Module):
@@ -400,8 +455,8 @@ class Critic(nn.Module):
 
     def forward(self, s: Tensor, a: Tensor, zsa: Tensor, zs: Tensor) -> Tensor:
         """-> Q [B, 2]."""
-        sa, emb = torch.cat([s, a], 1), torch.cat([zsa, zs], 1)
-        return torch.cat([self.q1(sa, emb), self.q2(sa, emb)], 1)
+        sa = torch.cat([s, a], 1)  # [B, obs + act]
+        return torch.cat([self.q1(sa, zsa, zs), self.q2(sa, zsa, zs)], 1)
 
 
 class Actor(nn.Module):
@@ -415,13 +470,50 @@ class Actor(nn.Module):
 
     def forward(self, s: Tensor, zs: Tensor) -> Tensor:
         """s [B, obs], z_s [B, zs_dim] -> a [B, act] in [-1, 1]."""
-        h = torch.cat([avg_l1_norm(self.l0(s)), zs], 1)
-        return torch.tanh(self.l3(F.relu(self.l2(F.relu(self.l1(h))))))
+        h = _linear_cat(self.l1, [avg_l1_norm(self.l0(s)), zs])  # [B, hidden]
+        return torch.tanh(self.l3(F.relu(self.l2(F.relu(h)))))
 
 
 # ------------------------------------------------------------------------------------------------
 # Agent
 # ------------------------------------------------------------------------------------------------
+
+
+def adam_step(optims: list[torch.optim.Adam], grads: list[Tensor]) -> None:
+    """`opt.step()` for each of `optims` (fused Adam, one param group each, equal hyper-parameters) with the
+    gradients `grads` of their parameters in order, as ONE call of torch.optim.adam.adam (the function behind
+    Adam.step): the same update and optimiser state, without step()'s per-call Python (~0.15 ms each)."""
+    params, exp_avgs, exp_avg_sqs, steps = [], [], [], []
+    for opt in optims:
+        (group,) = opt.param_groups
+        for p in group["params"]:
+            st = opt.state[p]
+            if not st:  # Adam's lazy initialisation (fused: a float32 step on the parameter's device)
+                st.update(step=torch.zeros((), dtype=torch.float32, device=p.device),
+                          exp_avg=torch.zeros_like(p), exp_avg_sq=torch.zeros_like(p))
+            params.append(p)
+            exp_avgs.append(st["exp_avg"])
+            exp_avg_sqs.append(st["exp_avg_sq"])
+            steps.append(st["step"])
+    group = optims[0].param_groups[0]
+    hyper = ("lr", "betas", "eps", "weight_decay", "amsgrad", "maximize")
+    if any(o.param_groups[0][k] != group[k] for o in optims for k in hyper) or group["amsgrad"]:
+        raise ValueError("adam_step: the optimisers must share their hyper-parameters (no amsgrad)")
+    (b1, b2), wd = group["betas"], group["weight_decay"]
+    adam_fn(params, grads, exp_avgs, exp_avg_sqs, [], steps, fused=True, amsgrad=False, beta1=b1,
+            beta2=b2, lr=group["lr"], weight_decay=wd, eps=group["eps"], maximize=group["maximize"])
+
+
+def _fused_layout(opt: torch.optim.Adam) -> None:
+    """After `load_state_dict` of a checkpoint written by the earlier, non-fused Adam: mark the group fused
+    (loading restores the saved flags) and keep each `step` where fused Adam does (float32 on the
+    parameter's device; the earlier layout kept it on the CPU). A no-op on checkpoints of this version."""
+    for group in opt.param_groups:
+        group["fused"] = True
+        for p in group["params"]:
+            if opt.state.get(p):
+                opt.state[p]["step"] = opt.state[p]["step"].to(p.device, torch.float32)
+
 
 _NETS = ("encoder", "fixed_encoder", "fixed_encoder_target", "actor", "actor_target", "critic",
          "critic_target")
@@ -448,10 +540,12 @@ class TD7Agent:
         self.fixed_encoder_target = self._frozen(self.encoder)
         self.actor_target = self._frozen(self.actor)
         self.critic_target = self._frozen(self.critic)
-        self.encoder_optim = torch.optim.Adam(self.encoder.parameters(), lr=cfg.lr)
-        self.critic_optim = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr)
-        self.actor_optim = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr)
-        self._actor_params = list(self.actor.parameters())
+        # Fused Adam (one kernel for all parameters instead of a Python loop of ~10 ops per parameter; the
+        # same state_dict layout). `update` steps them through `adam_step`, with torch.autograd.grad.
+        self.encoder_optim = torch.optim.Adam(self.encoder.parameters(), lr=cfg.lr, fused=True)
+        self.critic_optim = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr, fused=True)
+        self.actor_optim = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr, fused=True)
+        self._params = {k: list(getattr(self, k).parameters()) for k in ("encoder", "critic", "actor")}
         self.value_clip = ValueClip(self.device)
         self.generator = torch.Generator(device=self.device)
         self.generator.manual_seed(cfg.seed + 1)
@@ -479,13 +573,12 @@ class TD7Agent:
         self.step += 1
         idx, s, a, r, s2, not_done = buffer.sample(cfg.batch_size, self.generator)
 
-        # Encoder: predict the next embedding with the live encoder.
+        # Encoder: predict the next embedding with the live encoder. Its Adam step is taken together with
+        # the critic's (one fused call): nothing in between reads the live encoder.
         with torch.no_grad():
             next_zs = self.encoder.zs(s2)
         encoder_loss = F.mse_loss(self.encoder.zsa(self.encoder.zs(s), a), next_zs)
-        self.encoder_optim.zero_grad(set_to_none=True)
-        encoder_loss.backward()
-        self.encoder_optim.step()
+        encoder_grads = torch.autograd.grad(encoder_loss, self._params["encoder"])
 
         # Critic: fixed-target encoder + targets for y, fixed encoder for the online critic.
         with torch.no_grad():
@@ -500,9 +593,8 @@ class TD7Agent:
             f_zsa = self.fixed_encoder.zsa(f_zs, a)
         td = (self.critic(s, a, f_zsa, f_zs) - y).abs()  # [B, 2]
         critic_loss = lap_huber(td, cfg.min_priority)
-        self.critic_optim.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        self.critic_optim.step()
+        critic_grads = torch.autograd.grad(critic_loss, self._params["critic"])
+        adam_step([self.encoder_optim, self.critic_optim], [*encoder_grads, *critic_grads])
         buffer.update_priority(idx, td)
 
         # Actor (TD3+BC), every policy_freq updates; gradients only into the actor's parameters.
@@ -510,9 +602,7 @@ class TD7Agent:
             pi = self.actor(s, f_zs)
             q = self.critic(s, pi, self.fixed_encoder.zsa(f_zs, pi), f_zs)
             actor_loss = td3_bc_actor_loss(q, pi, a, cfg.bc_lambda)
-            self.actor_optim.zero_grad(set_to_none=True)
-            actor_loss.backward(inputs=self._actor_params)
-            self.actor_optim.step()
+            adam_step([self.actor_optim], torch.autograd.grad(actor_loss, self._params["actor"]))
             self.last_actor_loss = actor_loss.detach()
 
         if self.step % cfg.target_update_every == 0:
@@ -542,7 +632,9 @@ class TD7Agent:
         for k in _NETS:
             getattr(self, k).load_state_dict(state["nets"][k])
         for k in _OPTIMS:
-            getattr(self, k).load_state_dict(state["optims"][k])
+            opt = getattr(self, k)
+            opt.load_state_dict(state["optims"][k])
+            _fused_layout(opt)
         self.value_clip.load_state_dict(state["value_clip"])
         self.generator.set_state(state["generator"].cpu())
         self.step = int(state["step"])

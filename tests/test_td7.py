@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import copy
 import csv
 import dataclasses
 
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from cfb_lib import td7
 from cfb_lib.config import ConfigError, from_dict
@@ -159,6 +161,214 @@ def test_td7_solves_1d_reach(tmp_path):
     rows = list(csv.DictReader(open(tmp_path / "curve.csv")))
     assert [int(r["step"]) for r in rows] == [500, 1000, 1500]
     assert float(rows[-1]["critic_loss"]) < float(rows[0]["critic_loss"]) * 2
+
+
+# -- the fast update keeps the numerics -------------------------------------------------------------
+
+
+def _plain_norm(x):
+    return x / x.abs().mean(-1, keepdim=True).clamp(min=1e-8)
+
+
+def _plain_update(ag: td7.TD7Agent, buf: td7.LAPBuffer, optims: list) -> torch.Tensor:
+    """One TD7 update written plainly, as before the speed-up: one product per layer over concatenated
+    inputs, autograd through the composite AvgL1Norm, F.elu (expm1) everywhere, and per-network
+    torch.optim.Adam (non-fused) steps. Uses the networks, generator and value clip of `ag`."""
+    cfg = ag.cfg
+    elu, cat = F.elu, torch.cat
+
+    def zs(enc, s):
+        return _plain_norm(enc.zs3(elu(enc.zs2(elu(enc.zs1(s))))))
+
+    def zsa(enc, z, a):
+        return enc.zsa3(elu(enc.zsa2(elu(enc.zsa1(cat([z, a], 1))))))
+
+    def q(critic, s, a, z_sa, z_s):
+        sa, emb = cat([s, a], 1), cat([z_sa, z_s], 1)
+        return cat([h.l3(elu(h.l2(elu(h.l1(cat([_plain_norm(h.embed(sa)), emb], 1))))))
+                    for h in (critic.q1, critic.q2)], 1)
+
+    def pi(actor, s, z):
+        return torch.tanh(actor.l3(F.relu(actor.l2(F.relu(actor.l1(cat([_plain_norm(actor.l0(s)), z], 1)))))))
+
+    def step(opt, loss, inputs=None):
+        opt.zero_grad()
+        loss.backward(inputs=inputs)
+        opt.step()
+
+    ag.step += 1
+    idx, s, a, r, s2, not_done = buf.sample(cfg.batch_size, ag.generator)
+    with torch.no_grad():
+        next_zs = zs(ag.encoder, s2)
+    encoder_loss = F.mse_loss(zsa(ag.encoder, zs(ag.encoder, s), a), next_zs)
+    step(optims[0], encoder_loss)
+    with torch.no_grad():
+        fe, fet = ag.fixed_encoder, ag.fixed_encoder_target
+        t_zs = zs(fet, s2)
+        noise = torch.randn(a.shape, generator=ag.generator) * cfg.target_policy_noise
+        a2 = (pi(ag.actor_target, s2, t_zs) + noise.clamp(-cfg.noise_clip, cfg.noise_clip)).clamp(-1, 1)
+        q_next = q(ag.critic_target, s2, a2, zsa(fet, t_zs, a2), t_zs).amin(1, keepdim=True)
+        y = r + not_done * cfg.discount * q_next.clamp(ag.value_clip.lo, ag.value_clip.hi)
+        ag.value_clip.observe(y)
+        f_zs = zs(fe, s)
+        f_zsa = zsa(fe, f_zs, a)
+    td = (q(ag.critic, s, a, f_zsa, f_zs) - y).abs()
+    critic_loss = td7.lap_huber(td, cfg.min_priority)
+    step(optims[1], critic_loss)
+    buf.update_priority(idx, td)
+    if ag.step % cfg.policy_freq == 0:
+        p = pi(ag.actor, s, f_zs)
+        actor_loss = td7.td3_bc_actor_loss(q(ag.critic, s, p, zsa(fe, f_zs, p), f_zs), p, a, cfg.bc_lambda)
+        step(optims[2], actor_loss, list(ag.actor.parameters()))
+        ag.last_actor_loss = actor_loss.detach()
+    if ag.step % cfg.target_update_every == 0:
+        for target, source in (("actor_target", "actor"), ("critic_target", "critic"),
+                               ("fixed_encoder_target", "fixed_encoder"), ("fixed_encoder", "encoder")):
+            getattr(ag, target).load_state_dict(getattr(ag, source).state_dict())
+        buf.reset_max_priority()
+        ag.value_clip.on_target_update()
+    return torch.stack([critic_loss.detach(), ag.last_actor_loss, encoder_loss.detach()])
+
+
+def test_update_matches_plain_reference():
+    """12 updates (2 target updates, 6 actor updates) of TD7Agent.update equal the plain reference: losses,
+    every network tensor, the Adam moments (the gradients' running averages: these show a change of the
+    gradients by 1e-5 relative), the priorities and the clip range, up to float rounding."""
+    cfg = tiny_cfg()
+    data = random_data()
+    fast, ref = (td7.TD7Agent(cfg, 4, 2, device="cpu") for _ in range(2))
+    bufs = [td7.LAPBuffer(data, torch.device("cpu"), cfg.alpha, cfg.min_priority) for _ in range(2)]
+    optims = [torch.optim.Adam(getattr(ref, k).parameters(), lr=cfg.lr) for k in ("encoder", "critic", "actor")]
+    for _ in range(12):
+        got, want = fast.update(bufs[0]), _plain_update(ref, bufs[1], optims)
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6, equal_nan=True)
+    a, b = fast.tensors(), ref.tensors()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-6, msg=k)
+    for k, opt in zip(("encoder_optim", "critic_optim", "actor_optim"), optims):
+        fast_opt = getattr(fast, k)
+        for p, q in zip(fast_opt.param_groups[0]["params"], opt.param_groups[0]["params"]):
+            for m in ("exp_avg", "exp_avg_sq"):
+                want = opt.state[q][m]
+                torch.testing.assert_close(fast_opt.state[p][m], want, rtol=0, atol=1e-5 * float(want.abs().max()))
+    torch.testing.assert_close(bufs[0].priority, bufs[1].priority, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(torch.stack([fast.value_clip.lo, fast.value_clip.hi]),
+                               torch.stack([ref.value_clip.lo, ref.value_clip.hi]), rtol=1e-5, atol=1e-6)
+
+
+# Losses [critic, actor, encoder] of the first 12 updates of tiny_cfg() on random_data(), and per network the
+# sum and the sum of |.| of its parameters afterwards, recorded once from the implementation before the
+# speed-up (commit 38ba351, Intel Xeon / AVX-512). rtol 1e-4 leaves room for other CPUs' rounding.
+_GOLDEN_LOSSES = [
+    [1.1709551811, float("nan"), 1.5240912437], [1.7887727022, -0.0952966213, 1.5415630341],
+    [1.0985674858, -0.0952966213, 1.5023870468], [1.7444788218, -0.1214139611, 1.4343966246],
+    [1.6928752661, -0.1214139611, 1.460935235], [1.4131282568, -0.1149209142, 1.4882878065],
+    [1.868311882, -0.1149209142, 1.4796961546], [1.6515551805, -0.1114813164, 1.3914808035],
+    [1.2468640804, -0.1114813164, 1.412140131], [2.1480765343, -0.1187960729, 1.3897447586],
+    [1.6454689503, -0.1187960729, 1.363593936], [1.6607379913, -0.1123886555, 1.4158824682]]
+_GOLDEN_SUMS = {
+    "encoder": (-3.259632786, 149.299256803), "fixed_encoder": (-3.269071081, 149.312359124),
+    "fixed_encoder_target": (-3.286307607, 149.368923252), "actor": (-7.350664379, 100.123107687),
+    "actor_target": (-7.343594005, 100.125025712), "critic": (4.465627344, 208.412360118),
+    "critic_target": (4.489102605, 208.434191227)}
+
+
+def test_update_matches_golden_values_of_the_previous_implementation():
+    cfg = tiny_cfg()
+    buf = td7.LAPBuffer(random_data(), torch.device("cpu"), cfg.alpha, cfg.min_priority)
+    agent = td7.TD7Agent(cfg, buf.obs_dim, buf.act_dim, device="cpu")
+    losses = torch.stack([agent.update(buf) for _ in range(12)]).double()
+    torch.testing.assert_close(losses, torch.tensor(_GOLDEN_LOSSES, dtype=torch.float64), rtol=1e-4, atol=1e-6,
+                               equal_nan=True)
+    for k, (total, l1) in _GOLDEN_SUMS.items():
+        ps = [p.detach().double() for p in getattr(agent, k).parameters()]
+        assert sum(float(p.sum()) for p in ps) == pytest.approx(total, rel=1e-4, abs=1e-4), k
+        assert sum(float(p.abs().sum()) for p in ps) == pytest.approx(l1, rel=1e-4), k
+
+
+def test_avg_l1_norm_backward_matches_autograd():
+    """The hand-written backward of AvgL1Norm against autograd of the composite (and gradcheck in float64),
+    including a row at the eps clamp."""
+    x = torch.randn(6, 5, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(td7.avg_l1_norm, (x,))
+    x = torch.randn(64, 32)
+    x[3] *= 1e-10  # mean |x| < eps: the clamp is active (no gradient through the mean)
+    x.requires_grad_(True)
+    g = torch.randn(64, 32)
+    (got,), (want,) = (torch.autograd.grad(f(x), x, g) for f in (td7.avg_l1_norm, _plain_norm))
+    torch.testing.assert_close(td7.avg_l1_norm(x), _plain_norm(x), rtol=0, atol=0)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
+
+
+def test_no_grad_elu_equals_elu():
+    x = torch.cat([torch.linspace(-30, 30, 10001), torch.linspace(-1e-3, 1e-3, 10001), torch.tensor([0.0])])
+    with torch.no_grad():
+        fast = td7._elu(x.clone())
+    torch.testing.assert_close(fast, F.elu(x), rtol=0, atol=1.2e-7)
+    assert torch.equal(fast[x > 0], x[x > 0])
+
+
+def test_adam_step_equals_torch_adam():
+    """One fused call for two optimisers = each optimiser's own (non-fused) step, and the state it leaves
+    is a torch.optim.Adam state_dict that plain Adam loads and continues."""
+    torch.manual_seed(0)
+    nets = [torch.nn.Linear(5, 4), torch.nn.Linear(3, 2)]
+    copies = [copy.deepcopy(n) for n in nets]
+    fast = [torch.optim.Adam(n.parameters(), lr=1e-2, fused=True) for n in nets]
+    plain = [torch.optim.Adam(n.parameters(), lr=1e-2) for n in copies]
+    for _ in range(5):
+        grads = [torch.randn_like(p) for n in nets for p in n.parameters()]
+        td7.adam_step(fast, grads)
+        for p, gr in zip([p for n in copies for p in n.parameters()], grads):
+            p.grad = gr.clone()
+        for opt in plain:
+            opt.step()
+    for n, c in zip(nets, copies):
+        for p, q in zip(n.parameters(), c.parameters()):
+            torch.testing.assert_close(p, q, rtol=1e-6, atol=1e-7)
+    for f, p in zip(fast, plain):
+        fs, ps = f.state_dict(), p.state_dict()
+        assert fs["state"].keys() == ps["state"].keys()
+        assert all(fs["state"][i].keys() == ps["state"][i].keys() and fs["state"][i]["step"] == 5
+                   for i in fs["state"])
+        p.load_state_dict(fs)  # plain Adam reads the fused one's state
+
+
+def test_resume_from_a_checkpoint_of_non_fused_adam(tmp_path):
+    """Checkpoints written before the switch to fused Adam (param_groups with fused=None) load and continue
+    exactly like an uninterrupted run."""
+    cfg = tiny_cfg(target_update_every=4)
+    data = random_data()
+    bufs = [td7.LAPBuffer(data, torch.device("cpu"), cfg.alpha, cfg.min_priority) for _ in range(2)]
+    full, resumed = (td7.TD7Agent(cfg, 4, 2, device="cpu") for _ in range(2))
+    for _ in range(6):
+        full.update(bufs[0])
+    state = copy.deepcopy(full.state_dict())
+    for opt_state in state["optims"].values():
+        opt_state["param_groups"][0]["fused"] = None  # as torch.optim.Adam(params, lr) saved it
+    resumed.load_state_dict(state)
+    bufs[1].load_state_dict(bufs[0].state_dict())
+    assert all(getattr(resumed, k).param_groups[0]["fused"] for k in td7._OPTIMS)
+    for _ in range(5):
+        torch.testing.assert_close(full.update(bufs[0]), resumed.update(bufs[1]), rtol=0, atol=0,
+                                   equal_nan=True)
+    a, b = full.tensors(), resumed.tensors()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_network_parameters_keep_their_names_and_shapes():
+    """Checkpoints of earlier versions load (strict load_state_dict): same parameter names and shapes."""
+    agent = td7.TD7Agent(tiny_cfg(), 4, 2, device="cpu")  # obs 4, act 2, zs 8, hidden 16
+    lin = lambda name, o, i: {f"{name}.weight": (o, i), f"{name}.bias": (o,)}  # noqa: E731
+    enc = {**lin("zs1", 16, 4), **lin("zs2", 16, 16), **lin("zs3", 8, 16),
+           **lin("zsa1", 16, 10), **lin("zsa2", 16, 16), **lin("zsa3", 8, 16)}
+    head = {**lin("embed", 16, 6), **lin("l1", 16, 32), **lin("l2", 16, 16), **lin("l3", 1, 16)}
+    critic = {f"{q}.{k}": v for q in ("q1", "q2") for k, v in head.items()}
+    actor = {**lin("l0", 16, 4), **lin("l1", 16, 24), **lin("l2", 16, 16), **lin("l3", 2, 16)}
+    expected = {"encoder": enc, "fixed_encoder": enc, "fixed_encoder_target": enc, "actor": actor,
+                "actor_target": actor, "critic": critic, "critic_target": critic}
+    for net, shapes in expected.items():
+        assert {k: tuple(v.shape) for k, v in getattr(agent, net).state_dict().items()} == shapes, net
 
 
 # -- persistence -------------------------------------------------------------------------------
