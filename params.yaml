@@ -123,7 +123,7 @@ cfb:
   ablation_noise: [0.0, 0.1, 1.0]
   ablation_steps: 3000
   ablation_labels: [1000, 10000, 100000]
-  oracle_penalties: [1.0, 10.0, 100.0]  # diagnostic ceiling: Δr = -penalty from the true test dynamics (not the paper's method)
+  oracle_penalties: [0.1, 0.3, 1.0, 10.0, 100.0]  # diagnostic ceiling: Δr = -penalty from the true test dynamics (not the paper's method)
   scale_ablation: [0.1, 0.3, 1.0, 3.0, 10.0, 100.0]  # delta_r_scale values of the Δr-weight ablation (every test context)
   dataset_sizes: [1000, 3000, 10000, 30000, 100000]  # |d_c| of the dataset-size study (stage dataset_size)
   workers: 2             # dataset-size points side by side, one process and one torch thread each
