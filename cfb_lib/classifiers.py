@@ -20,7 +20,9 @@ training. `ContextClassifier.delta_r` still computes it through the log-probabil
 densities p_test(s, a, s') / p_train(s, a, s') under balanced batches. The residual form subtracts the SA
 log-ratio, so it is unidentified where the test data has no support for (s, a); in MuJoCo's discrete step
 every transition the obstacles change starts inside the (ball-inflated) obstacle, exactly there. The full
-form marks those states instead (docs/cfb_study.md). `trans_input: delta` feeds f_trans (s, a, s' - s).
+form keeps the SA term, which is low there, but also the (s, a) density ratio of the two datasets'
+behaviours; measured, it ranks the changed transitions at most slightly better and is noisier elsewhere
+(docs/cfb_study.md). `trans_input: delta` feeds f_trans (s, a, s' - s).
 
 Input noise and standardisation (a recorded deviation): the paper applies Gaussian noise with σ = 1
 to the classifier inputs. In raw units σ = 1 is about three times the arena's half-width (positions lie in
