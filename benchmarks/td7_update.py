@@ -81,9 +81,10 @@ def load_revision(rev: str) -> ModuleType:
 class Runner:
     """One implementation (a td7 module) with its own agent and buffer over the shared data."""
 
-    def __init__(self, mod: ModuleType, data: dict, hidden: int, zs: int, batch: int, device: torch.device):
+    def __init__(self, mod: ModuleType, data: dict, hidden: int, zs: int, batch: int, device: torch.device,
+                 **extra):
         cfg = mod.TD7Config(batch_size=batch, zs_dim=zs, enc_hidden=hidden, critic_hidden=hidden,
-                            actor_hidden=hidden, device=device.type)
+                            actor_hidden=hidden, device=device.type, **extra)
         self.buffer = mod.LAPBuffer(data, device, alpha=0.4, min_priority=1.0)
         self.agent = mod.TD7Agent(cfg, self.buffer.obs_dim, self.buffer.act_dim, device=device)
         self.device = device
@@ -102,8 +103,8 @@ class Runner:
 
 
 def time_updates(hidden: int, zs: int, batch: int, data: dict, steps: int, reps: int, warmup: int,
-                 device: torch.device, baseline: ModuleType | None = None) -> dict:
-    runners = {"new": Runner(td7, data, hidden, zs, batch, device)}
+                 device: torch.device, baseline: ModuleType | None = None, compile: bool = False) -> dict:
+    runners = {"new": Runner(td7, data, hidden, zs, batch, device, compile=compile)}
     if baseline is not None:
         runners["baseline"] = Runner(baseline, data, hidden, zs, batch, device)
     losses = {k: torch.stack(r.run(warmup)) for k, r in runners.items()}  # [warmup, 3]
@@ -147,6 +148,8 @@ def main() -> None:
     ap.add_argument("--device", default="auto")
     ap.add_argument("--baseline-rev", default=None, metavar="REV",
                     help="also time cfb_lib/td7.py as committed at REV (e.g. HEAD), interleaved with this one")
+    ap.add_argument("--compile", action="store_true", help="time the working tree with td7.compile on (the "
+                    "compilation happens in the untimed warmup)")
     ap.add_argument("--json", action="store_true", help="print one JSON object (else a short table)")
     args = ap.parse_args()
     if args.threads:
@@ -156,7 +159,7 @@ def main() -> None:
     baseline = load_revision(args.baseline_rev) if args.baseline_rev else None
     data = fake_data(args.buffer)
     sizes = [(args.hidden, args.zs)] + ([] if args.no_small else [(args.small_hidden, args.small_zs)])
-    results = [time_updates(h, z, args.batch, data, steps, args.reps, args.warmup, device, baseline)
+    results = [time_updates(h, z, args.batch, data, steps, args.reps, args.warmup, device, baseline, args.compile)
                for h, z in sizes]
     out = {
         "benchmark": "td7_update",
@@ -168,12 +171,13 @@ def main() -> None:
         "reps": args.reps,
         "warmup": args.warmup,
         "baseline_rev": args.baseline_rev,
+        "compile": args.compile,
         "results": results,
     }
     if args.json:
         print(json.dumps(out, indent=2))
     else:
-        print(f"{out['device']}, torch {out['torch']}, {out['threads']} threads, buffer {args.buffer}, "
+        print(f"{out['device']}, torch {out['torch']}, {out['threads']} threads, compile {args.compile}, buffer {args.buffer}, "
               f"{args.reps} reps of {steps} updates")
         for r in results:
             print(f"  H{r['hidden']} zs{r['zs_dim']} batch {r['batch']}: {r['ms_per_update']:.2f} ms/update "

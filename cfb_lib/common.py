@@ -83,8 +83,9 @@ def map_processes(fn: Callable[[Any], Any], items: list, workers: int = 1, desc:
         return [f.result() for f in futures]
 
 
-EXTENDABLE_KEYS = ("num_steps",)
-"""config keys a resumed training run may change: a longer run continues a shorter one's checkpoint"""
+EXTENDABLE_KEYS = ("num_steps", "compile")
+"""config keys a resumed training run may change, left out of run-folder names: a longer run continues a
+shorter one's checkpoint, and a compiled update continues an eager one (TD7's `compile`)"""
 
 
 def run_dir(root: str | os.PathLike, name: str, cfg_dict: dict, *extra) -> Path:

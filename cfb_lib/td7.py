@@ -46,6 +46,7 @@ import csv
 import dataclasses
 import io
 import math
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
@@ -136,6 +137,8 @@ class TD7Config:
     """Write `checkpoint.pt` every this many updates (and at the end / at `stop_after`)."""
     device: str = "auto"
     """Torch device: 'auto' (CUDA when available), 'cpu', 'cuda' or 'cuda:<i>'."""
+    compile: bool = False
+    """torch.compile the update's loss and target computations (same algorithm, float-rounding differences)."""
     seed: int = 0
     """Seed of the network initialisation and of the torch.Generator behind batches and noise."""
 
@@ -168,6 +171,8 @@ class TD7Config:
 
 def avg_l1_norm(x: Tensor, eps: float = 1e-8) -> Tensor:
     """AvgL1Norm: x / max(mean |x| over the last dim, eps); with gradients through `_AvgL1Norm`."""
+    if torch.compiler.is_compiling():  # the compiler fuses the composite and derives its backward
+        return x / x.abs().mean(-1, keepdim=True).clamp(min=eps)
     if torch.is_grad_enabled() and x.requires_grad:
         return _AvgL1Norm.apply(x, eps)
     return x / x.abs().mean(-1, keepdim=True).clamp_(min=eps)
@@ -202,6 +207,8 @@ def _elu(x: Tensor) -> Tensor:
     Without (targets, fixed encoders): max(x, exp(min(x, 0)) - 1), which is ELU (expm1(x) >= x) in four
     cheap passes: the vectorised expm1 costs ~2x as much. It differs from expm1 by float rounding only
     (exp(x) - 1 is exact for x in [-ln 2, 0]; |error| <= 6e-8 overall)."""
+    if torch.compiler.is_compiling():
+        return F.elu(x)
     if torch.is_grad_enabled():
         return F.elu(x, inplace=True)
     e = torch.clamp(x, max=0.0).exp_().sub_(1.0)
@@ -215,8 +222,10 @@ def _linear_cat(layer: nn.Linear, xs: list[Tensor]) -> Tensor:
     critic's first layer, whose z_sa and z_s come from the frozen encoder)."""
     ws = layer.weight.split([x.shape[1] for x in xs], 1)
     out = F.linear(xs[-1], ws[-1], layer.bias)  # [B, out]
+    compiling = torch.compiler.is_compiling()
     for x, w in zip(xs[:-1], ws[:-1]):
-        out = out.addmm_(x, w.t())  # in place: the product's backward does not need its output
+        # in place in eager mode: the product's backward does not need its output
+        out = torch.addmm(out, x, w.t()) if compiling else out.addmm_(x, w.t())
     return out
 
 
@@ -546,6 +555,9 @@ class TD7Agent:
         self.critic_optim = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr, fused=True)
         self.actor_optim = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr, fused=True)
         self._params = {k: list(getattr(self, k).parameters()) for k in ("encoder", "critic", "actor")}
+        for name in ("_critic_step", "_actor_loss"):
+            fn = getattr(self, name + "_eager")
+            setattr(self, name, torch.compile(fn, dynamic=False, mode=os.environ.get("TD7_COMPILE_MODE") or None) if cfg.compile else fn)
         self.value_clip = ValueClip(self.device)
         self.generator = torch.Generator(device=self.device)
         self.generator.manual_seed(cfg.seed + 1)
@@ -572,36 +584,24 @@ class TD7Agent:
         cfg = self.cfg
         self.step += 1
         idx, s, a, r, s2, not_done = buffer.sample(cfg.batch_size, self.generator)
+        noise = torch.randn(a.shape, generator=self.generator, device=self.device)  # [B, act]
 
-        # Encoder: predict the next embedding with the live encoder. Its Adam step is taken together with
-        # the critic's (one fused call): nothing in between reads the live encoder.
-        with torch.no_grad():
-            next_zs = self.encoder.zs(s2)
-        encoder_loss = F.mse_loss(self.encoder.zsa(self.encoder.zs(s), a), next_zs)
-        encoder_grads = torch.autograd.grad(encoder_loss, self._params["encoder"])
-
-        # Critic: fixed-target encoder + targets for y, fixed encoder for the online critic.
-        with torch.no_grad():
-            t_zs = self.fixed_encoder_target.zs(s2)
-            noise = torch.randn(a.shape, generator=self.generator, device=self.device)
-            noise = (noise * cfg.target_policy_noise).clamp(-cfg.noise_clip, cfg.noise_clip)
-            a2 = (self.actor_target(s2, t_zs) + noise).clamp(-1.0, 1.0)
-            q_next = self.critic_target(s2, a2, self.fixed_encoder_target.zsa(t_zs, a2), t_zs)
-            y = r + not_done * cfg.discount * self.value_clip.clip(q_next.amin(1, keepdim=True))  # [B,1]
-            self.value_clip.observe(y)
-            f_zs = self.fixed_encoder.zs(s)
-            f_zsa = self.fixed_encoder.zsa(f_zs, a)
-        td = (self.critic(s, a, f_zsa, f_zs) - y).abs()  # [B, 2]
-        critic_loss = lap_huber(td, cfg.min_priority)
-        critic_grads = torch.autograd.grad(critic_loss, self._params["critic"])
-        adam_step([self.encoder_optim, self.critic_optim], [*encoder_grads, *critic_grads])
+        # Encoder and critic: one graph, one backward and one fused Adam call (their parameters are disjoint,
+        # and nothing between the encoder's gradient and the critic's step reads the live encoder).
+        encoder_loss, critic_loss, td, y, f_zs = self._critic_step(s, a, r, s2, not_done, noise, self.value_clip.lo,
+                                                                   self.value_clip.hi)
+        self.value_clip.observe(y)
+        grads = torch.autograd.grad(encoder_loss + critic_loss, self._params["encoder"] + self._params["critic"])
+        adam_step([self.encoder_optim, self.critic_optim], list(grads))
         buffer.update_priority(idx, td)
 
         # Actor (TD3+BC), every policy_freq updates; gradients only into the actor's parameters.
         if self.step % cfg.policy_freq == 0:
-            pi = self.actor(s, f_zs)
-            q = self.critic(s, pi, self.fixed_encoder.zsa(f_zs, pi), f_zs)
-            actor_loss = td3_bc_actor_loss(q, pi, a, cfg.bc_lambda)
+            self.critic.requires_grad_(False)  # no critic weight gradients in the (compiled) backward
+            try:
+                actor_loss = self._actor_loss(s, a, f_zs)
+            finally:
+                self.critic.requires_grad_(True)
             adam_step([self.actor_optim], torch.autograd.grad(actor_loss, self._params["actor"]))
             self.last_actor_loss = actor_loss.detach()
 
@@ -614,6 +614,36 @@ class TD7Agent:
             self.value_clip.on_target_update()
 
         return torch.stack([critic_loss.detach(), self.last_actor_loss, encoder_loss.detach()])
+
+    # The two computations of an update that build graphs: tensors in, tensors out (`compile` compiles each).
+
+    def _critic_step_eager(self, s: Tensor, a: Tensor, r: Tensor, s2: Tensor, not_done: Tensor, noise: Tensor,
+                           lo: Tensor, hi: Tensor) -> tuple[Tensor, ...]:
+        """(encoder loss, critic loss, |δ| [B, 2], y [B, 1], f_fixed(s) [B, zs]); noise [B, act] ~ N(0, 1) and
+        [lo, hi] the active value-clipping range."""
+        cfg = self.cfg
+        # Encoder: predict the live encoder's next embedding (a target without gradients).
+        with torch.no_grad():
+            next_zs = self.encoder.zs(s2)  # [B, zs]
+        encoder_loss = F.mse_loss(self.encoder.zsa(self.encoder.zs(s), a), next_zs)
+        with torch.no_grad():
+            # TD target: target actor and critic on the fixed-target encoder.
+            t_zs = self.fixed_encoder_target.zs(s2)
+            noise = (noise * cfg.target_policy_noise).clamp(-cfg.noise_clip, cfg.noise_clip)
+            a2 = (self.actor_target(s2, t_zs) + noise).clamp(-1.0, 1.0)
+            q_next = self.critic_target(s2, a2, self.fixed_encoder_target.zsa(t_zs, a2), t_zs)  # [B, 2]
+            y = r + not_done * cfg.discount * clip_value(q_next.amin(1, keepdim=True), lo, hi)  # [B, 1]
+            # The online critic reads the fixed encoder.
+            f_zs = self.fixed_encoder.zs(s)
+            f_zsa = self.fixed_encoder.zsa(f_zs, a)
+        td = (self.critic(s, a, f_zsa, f_zs) - y).abs()  # [B, 2]
+        return encoder_loss, lap_huber(td, cfg.min_priority), td, y, f_zs
+
+    def _actor_loss_eager(self, s: Tensor, a: Tensor, f_zs: Tensor) -> Tensor:
+        """TD3+BC loss of π(s) under the online critic (fixed encoder)."""
+        pi = self.actor(s, f_zs)
+        q = self.critic(s, pi, self.fixed_encoder.zsa(f_zs, pi), f_zs)
+        return td3_bc_actor_loss(q, pi, a, self.cfg.bc_lambda)
 
     # -- state -------------------------------------------------------------------------------------
 

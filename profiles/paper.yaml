@@ -43,3 +43,4 @@ td7:                     # Table 4
   log_every: 1000
   eval_every: 5000
   checkpoint_every: 50000
+  compile: false         # eager, as the reference; true compiles the update (not timed on a GPU here)

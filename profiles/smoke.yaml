@@ -24,4 +24,4 @@ classifiers: {hidden: 32, batch_size: 64, num_steps: 200, log_every: 50}
 cfb: {ablation_noise: [0.0, 1.0], ablation_steps: 100, ablation_labels: [100, 1000], scale_ablation: [0.3, 1.0], oracle_penalties: [1.0, 10.0],
       dataset_sizes: [500]}
 td7: {zs_dim: 32, enc_hidden: 32, critic_hidden: 32, actor_hidden: 32, num_steps: 200, log_every: 50,
-      eval_every: 100, checkpoint_every: 100}
+      eval_every: 100, checkpoint_every: 100, compile: false}

@@ -286,6 +286,27 @@ def test_update_matches_golden_values_of_the_previous_implementation():
         assert sum(float(p.abs().sum()) for p in ps) == pytest.approx(l1, rel=1e-4), k
 
 
+def test_compiled_update_matches_eager(tmp_path):
+    """`compile: true` (torch.compile of the two graph-building parts of the update) gives the eager update's
+    losses, networks and priorities up to float rounding, over 12 updates (2 target updates, 6 actor updates);
+    it shares the eager run's folder, and a compiled run resumes an eager checkpoint."""
+    eager_cfg, comp_cfg = tiny_cfg(), tiny_cfg(compile=True)
+    data = random_data()
+    bufs = [td7.LAPBuffer(data, torch.device("cpu"), eager_cfg.alpha, eager_cfg.min_priority) for _ in range(2)]
+    eager, comp = td7.TD7Agent(eager_cfg, 4, 2, device="cpu"), td7.TD7Agent(comp_cfg, 4, 2, device="cpu")
+    for _ in range(12):
+        torch.testing.assert_close(comp.update(bufs[1]), eager.update(bufs[0]), rtol=1e-5, atol=1e-6,
+                                   equal_nan=True)
+    a, b = comp.tensors(), eager.tensors()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-6, msg=k)
+    torch.testing.assert_close(bufs[1].priority, bufs[0].priority, rtol=1e-5, atol=1e-6)
+    assert td7.stage_run_dir(eager_cfg, "c", "t", data) == td7.stage_run_dir(comp_cfg, "c", "t", data)
+    cfg = dict(num_steps=8, checkpoint_every=4, log_every=4)
+    td7.train(tiny_cfg(**cfg), data, tmp_path, progress=False, stop_after=4)
+    assert td7.train(tiny_cfg(**cfg, compile=True), data, tmp_path, progress=False).step == 8
+
+
 def test_avg_l1_norm_backward_matches_autograd():
     """The hand-written backward of AvgL1Norm against autograd of the composite (and gradcheck in float64),
     including a row at the eps clamp."""
