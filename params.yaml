@@ -148,4 +148,4 @@ td7:                     # offline TD7 oracle (Table 4 = profiles/paper.yaml); r
   eval_every: 2000
   checkpoint_every: 2000
   device: auto
-  compile: true          # torch.compile the update: 1.2x on one CPU thread, about a minute to compile (docs/td7_study.md)
+  compile: false         # true: torch.compile the update, 1.2x on one CPU thread after ~1 min of compiling (docs/td7_study.md); the committed oracles are eager

@@ -10,8 +10,9 @@ and Δr is read off in both forms (`residual`, Eq. 6; `full`, the transition log
 context): `cfb.delta_r_report` (AUC and lowest-decile share over the changed labels, split by whether they
 start inside an obstacle; mean |Δr| over the unchanged ones). With `--fb`: ‖ΣΔr·B‖ / ‖Σr·B‖
 (`cfb.delta_r_weight`) and CFB's IQM over `evaluation.rollouts` episodes with that one FB model, z from the
-labels of its seed. Trained classifiers are kept in `--cache` and results in `--out`, so a re-run only does
-what is missing. One torch thread.
+labels of its seed. Trained classifiers are kept in `--cache` (under a hash of their config, the bytes of their
+training files and the code of cfb_lib.classifiers and its imports) and results in `--out`, so a re-run only
+does what is missing. One torch thread.
 """
 
 from __future__ import annotations
@@ -78,12 +79,15 @@ def main() -> None:
                 cfg = config.from_dict(clf_lib.ClassifierConfig,
                                        {**P["classifiers"], **SETTINGS[setting], "seed": seed, "device": "cpu"},
                                        "classifiers")
-                path = Path(a.cache) / f"{setting}_seed{seed}_{ctx.name}.pt"
+                inf_path = f"data/datasets/{ctx.name}_inference.npz"
+                key = {"config": dataclasses.asdict(cfg), "code": common.code_digest(["classifiers"]),
+                       "files": [common.file_digest(p) for p in ("data/datasets/train.npz", inf_path)]}
+                path = Path(a.cache) / f"{setting}_seed{seed}_{ctx.name}_{common.config_hash(key)}.pt"
                 t0 = time.perf_counter()
                 if path.exists():
                     clf, seconds = clf_lib.load_classifier(path, "cpu"), None
                 else:
-                    inf = data.load_dataset(f"data/datasets/{ctx.name}_inference.npz")
+                    inf = data.load_dataset(inf_path)
                     clf, m = clf_lib.train_classifiers(cfg, train.arrays(), inf.arrays(), progress=False)
                     clf_lib.save_classifier(clf, path)
                     seconds = m["seconds"]

@@ -13,6 +13,10 @@ and times it interleaved with the working-tree version: same data, same thread c
 repetition by repetition (order swapped every repetition), so both see the same machine load. It prints
 both medians, their ratio, and the largest relative difference of the losses of the warmup updates (both
 agents start from the same seed, so this is the numerical agreement of the two implementations).
+
+`--compile` times the working tree with `td7.compile` on (compiled during the untimed warmup); `--profile`
+adds one profiled repetition of it and prints how many matrix products an update runs and how long they take:
+the floor that no change to the rest of the arithmetic can go below.
 """
 
 from __future__ import annotations
@@ -103,7 +107,8 @@ class Runner:
 
 
 def time_updates(hidden: int, zs: int, batch: int, data: dict, steps: int, reps: int, warmup: int,
-                 device: torch.device, baseline: ModuleType | None = None, compile: bool = False) -> dict:
+                 device: torch.device, baseline: ModuleType | None = None, compile: bool = False,
+                 profile: bool = False) -> dict:
     runners = {"new": Runner(td7, data, hidden, zs, batch, device, compile=compile)}
     if baseline is not None:
         runners["baseline"] = Runner(baseline, data, hidden, zs, batch, device)
@@ -115,11 +120,23 @@ def time_updates(hidden: int, zs: int, batch: int, data: dict, steps: int, reps:
             w, c = runners[k].time(steps)
             wall[k].append(w)
             cpu[k].append(c)
+    if profile:  # the share of the matrix products, which no change of the arithmetic's overhead can remove
+        from torch.profiler import ProfilerActivity
+        from torch.profiler import profile as torch_profile
+        with torch_profile(activities=[ProfilerActivity.CPU]) as prof:
+            runners["new"].run(steps)
+        ev = [e for e in prof.key_averages() if e.key in ("aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm")]
+        total = sum(e.self_cpu_time_total for e in prof.key_averages())
+        products_ms = sum(e.self_cpu_time_total for e in ev) / steps / 1e3
     med = {k: statistics.median(v) for k, v in wall.items()}
     med_cpu = {k: statistics.median(v) for k, v in cpu.items()}
     out = {"hidden": hidden, "zs_dim": zs, "batch": batch, "ms_per_update": round(med["new"], 3),
            "cpu_ms_per_update": round(med_cpu["new"], 3), "ms_per_update_reps": [round(x, 3) for x in wall["new"]],
            "hours_per_1M": round(med["new"] * 1e6 / 3.6e6, 2)}
+    if profile:
+        out.update({"profiled_products_ms_per_update": round(products_ms, 3),
+                    "profiled_products_per_update": sum(e.count for e in ev) / steps,
+                    "profiled_products_share": round(sum(e.self_cpu_time_total for e in ev) / total, 3)})
     if baseline is not None:
         ref = losses["baseline"][:, [0, 2]]  # critic, encoder (the actor loss starts as NaN)
         rel = ((losses["new"][:, [0, 2]] - ref).abs() / ref.abs().clamp(min=1e-12)).max()
@@ -150,6 +167,8 @@ def main() -> None:
                     help="also time cfb_lib/td7.py as committed at REV (e.g. HEAD), interleaved with this one")
     ap.add_argument("--compile", action="store_true", help="time the working tree with td7.compile on (the "
                     "compilation happens in the untimed warmup)")
+    ap.add_argument("--profile", action="store_true", help="also profile one repetition of the working tree: "
+                    "the time and share of its matrix products (torch.profiler self time)")
     ap.add_argument("--json", action="store_true", help="print one JSON object (else a short table)")
     args = ap.parse_args()
     if args.threads:
@@ -159,7 +178,8 @@ def main() -> None:
     baseline = load_revision(args.baseline_rev) if args.baseline_rev else None
     data = fake_data(args.buffer)
     sizes = [(args.hidden, args.zs)] + ([] if args.no_small else [(args.small_hidden, args.small_zs)])
-    results = [time_updates(h, z, args.batch, data, steps, args.reps, args.warmup, device, baseline, args.compile)
+    results = [time_updates(h, z, args.batch, data, steps, args.reps, args.warmup, device, baseline, args.compile,
+                            args.profile)
                for h, z in sizes]
     out = {
         "benchmark": "td7_update",
@@ -182,6 +202,10 @@ def main() -> None:
         for r in results:
             print(f"  H{r['hidden']} zs{r['zs_dim']} batch {r['batch']}: {r['ms_per_update']:.2f} ms/update "
                   f"(CPU {r['cpu_ms_per_update']:.2f} ms; {r['hours_per_1M']:.2f} h per 1M)")
+            if args.profile:
+                print(f"    profiled: {r['profiled_products_per_update']:.0f} matrix products per update, "
+                      f"{r['profiled_products_ms_per_update']:.2f} ms ({100 * r['profiled_products_share']:.0f} % "
+                      "of the profiled time)")
             if baseline is not None:
                 print(f"    baseline {args.baseline_rev}: {r['baseline_ms_per_update']:.2f} ms/update (CPU "
                       f"{r['baseline_cpu_ms_per_update']:.2f} ms); speed-up {r['speedup']:.2f}x wall, "

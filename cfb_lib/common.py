@@ -1,4 +1,4 @@
-"""Small shared plumbing: devices, seeding, atomic file writes and checkpoints.
+"""Small shared plumbing: devices, seeding, atomic file writes, checkpoints and cache keys.
 
 Outputs are written to a temporary file in the same folder and renamed into place, so an interrupted run
 never leaves a half-written dataset, checkpoint or metrics file behind.
@@ -6,6 +6,7 @@ never leaves a half-written dataset, checkpoint or metrics file behind.
 
 from __future__ import annotations
 
+import ast
 import dataclasses
 import hashlib
 import io
@@ -13,7 +14,7 @@ import json
 import os
 import tempfile
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterable
 
 import numpy as np
 import torch
@@ -43,6 +44,69 @@ def data_fingerprint(arrays: dict[str, np.ndarray]) -> str:
         a = np.ascontiguousarray(arrays[key])
         h.update(json.dumps([key, a.dtype.str, a.shape]).encode())
         h.update(memoryview(a).cast("B"))
+    return h.hexdigest()[:16]
+
+
+LIB_DIR = Path(__file__).resolve().parent
+"""The cfb_lib package folder, whose modules `code_digest` reads (a test points it at a scratch copy)."""
+
+
+def imported_modules(source: str, lib: str | os.PathLike | None = None) -> set[str]:
+    """cfb_lib modules (names of files in `lib`, default `LIB_DIR`) that Python `source` imports anywhere,
+    function-level imports included; `import cfb_lib` counts as "__init__"."""
+    lib = Path(lib or LIB_DIR)
+    found = set()
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module \
+                and node.module.split(".")[0] == "cfb_lib":
+            if node.module == "cfb_lib":  # from cfb_lib import a, b
+                found |= {"__init__", *(a.name for a in node.names)}
+            else:  # from cfb_lib.a import x
+                found |= {"__init__", node.module.split(".")[1]}
+        elif isinstance(node, ast.Import):
+            for a in node.names:
+                parts = a.name.split(".")
+                if parts[0] == "cfb_lib":
+                    found |= {"__init__", *parts[1:2]}
+    return {m for m in found if (lib / f"{m}.py").exists()}
+
+
+def module_closure(entries: Iterable[str], lib: str | os.PathLike | None = None) -> list[str]:
+    """The cfb_lib modules `entries` (module names) are and import, directly or through each other, sorted.
+    The same modules are each dvc.yaml stage's code dependencies (tests/test_dvc_deps.py)."""
+    lib = Path(lib or LIB_DIR)
+    todo, seen = list(entries), set()
+    while todo:
+        m = todo.pop()
+        if m not in seen:
+            path = lib / f"{m}.py"
+            if not path.exists():
+                raise FileNotFoundError(f"no cfb_lib module {m!r} in {lib}")
+            seen.add(m)
+            todo += imported_modules(path.read_text(), lib)
+    return sorted(seen)
+
+
+def _code_only(source: str) -> str:
+    """The AST of `source` without docstrings, as text: comments, docstrings and layout do not count."""
+    tree = ast.parse(source)
+    for node in ast.walk(tree):
+        body = getattr(node, "body", None)
+        if (isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)) and body
+                and isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant)
+                and isinstance(body[0].value.value, str)):
+            node.body = body[1:] or [ast.Pass()]
+    return ast.dump(tree, include_attributes=False)
+
+
+def code_digest(entries: Iterable[str], lib: str | os.PathLike | None = None) -> str:
+    """Short sha256 of the code of `module_closure(entries)`: part of a cache key, so that a cached result is
+    recomputed once the code that computes it changes. Comments, docstrings and formatting are left out;
+    the versions of installed packages (environment.lock) are not part of it."""
+    lib = Path(lib or LIB_DIR)
+    h = hashlib.sha256()
+    for m in module_closure(entries, lib):
+        h.update(json.dumps([m, _code_only((lib / f"{m}.py").read_text())]).encode())
     return h.hexdigest()[:16]
 
 

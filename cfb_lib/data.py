@@ -26,8 +26,8 @@ from cfb_lib import common, envs
 from cfb_lib.rnd import RNDAgent, RNDConfig
 
 OBS_DIM, ACTION_DIM = 4, 2
-COLLECTOR_VERSION = 2
-"""bumped when the collector's algorithm changes, so older cached collections are not reused"""
+COLLECTION_CODE = ("data",)
+"""the modules whose code (with what they import) keys cached collections: see `collect_cached`"""
 # key -> (trailing shape, dtype) of every array in a dataset file
 SCHEMA = {
     "observation": ((OBS_DIM,), np.float32),
@@ -389,15 +389,15 @@ def machine_info() -> dict:
 def collect_cached(context: envs.Context, steps: int, cfg: DataConfig, cache_dir: str | os.PathLike,
                    agent: str | None = None, progress: bool = True) -> Dataset:
     """`collect`, resumable per context: a finished collection is cached under a hash of its settings
-    (the context's geometry included), so a re-run after an interruption skips what is already done.
-    Its timing is kept beside it (`.json`), not in the dataset, so identical collections are identical files."""
+    (the context's geometry included) and of the code that collects it (`common.code_digest` of this module
+    and what it imports), so a re-run after an interruption skips what is already done, and a change to the
+    collector's code collects afresh. Its timing is kept beside it (`.json`), not in the dataset, so
+    identical collections are identical files."""
     agent = agent or cfg.agent
     key = {"context": dataclasses.asdict(context), "steps": steps, "n_envs": cfg.n_envs, "seed": cfg.seed,
            "agent": agent, "rnd": dataclasses.asdict(cfg.rnd) if agent == "rnd" else None,
-           "stagger": cfg.stagger, "collector": COLLECTOR_VERSION}
-    starts = cfg.starts_of(context)
-    if starts != "spawn":  # in the key only when not the default, so spawn-start collections keep their names
-        key["starts"] = starts
+           "stagger": cfg.stagger, "starts": cfg.starts_of(context), "code": common.code_digest(COLLECTION_CODE)}
+    starts = key["starts"]
     path = Path(cache_dir) / f"{context.name}-{agent}-{common.config_hash(key)}.npz"
     timing_path = path.with_suffix(".json")
     if path.exists():

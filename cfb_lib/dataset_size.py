@@ -4,8 +4,9 @@ One point of the study is one (seed, test context, size) job: classifiers traine
 subsample of `size` transitions of the context's dataset, CFB's z inferred from the seed's labels with their
 Δr, `evaluation.rollouts` episodes in the context, and the Δr check against the true dynamics. Jobs are
 independent, so they run in worker processes side by side (`run_points`), and each finished point is cached
-under a hash of everything it reads (settings and the bytes of its input files): an interrupted stage
-resumes with the points it has not done, and changed inputs never reuse an old point.
+under a hash of everything it reads (settings, the bytes of its input files, and the code of this module and
+of the cfb_lib modules it imports): an interrupted stage resumes with the points it has not done, and changed
+inputs or code never reuse an old point.
 
     python -m cfb_lib.dataset_size [--seeds 1 2] [--workers 2] [--reverse]
 
@@ -27,9 +28,8 @@ if TYPE_CHECKING:
     from cfb_lib.envs import Context
     from cfb_lib.evaluation import EnvConfig, EvalConfig
 
-CACHE_VERSION = 2
-"""part of every point's cache key. The key holds the settings and the input files' bytes, not the code:
-raise it when a change to the code changes what a point computes (or delete data/cache/dataset_size/)"""
+POINT_CODE = ("dataset_size",)
+"""the modules whose code (with what they import) keys every cached point: see `cache_path`"""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,8 +83,9 @@ def run_point(point: Point, s: Settings) -> dict:
 
 
 def cache_path(point: Point, s: Settings, cache_dir: str | os.PathLike) -> Path:
-    """Where the point's result is kept: a hash of its settings and of its three input files' bytes."""
-    key = {"version": CACHE_VERSION, "seed": point.seed, "context": dataclasses.asdict(point.context),
+    """Where the point's result is kept: a hash of its settings, of its three input files' bytes and of the
+    code that computes it (`common.code_digest`: comments and docstrings do not count)."""
+    key = {"code": common.code_digest(POINT_CODE), "seed": point.seed, "context": dataclasses.asdict(point.context),
            "size": point.size, "classifiers": s.classifiers, "env": dataclasses.asdict(s.env),
            "evaluation": dataclasses.asdict(s.evaluation), "labels": s.labels, "delta_r_scale": s.delta_r_scale,
            "files": [common.file_digest(p) for p in (point.train_path, point.test_path, point.model_path)]}

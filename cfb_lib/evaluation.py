@@ -148,6 +148,32 @@ def probability_of_improvement(x: np.ndarray, y: np.ndarray, reps: int = 50_000,
     return float(point["p"]), float(lo), float(hi)
 
 
+def flat_from(steps: Sequence[int], returns: Sequence[float], scale: float, tol: float = 0.1,
+              min_points: int = 2) -> int | None:
+    """The first evaluation step T from which a learning curve is flat over the last quarter of training.
+
+    A run stopped at T is flat when the mean return of its evaluations in (3T/4, T] differs from the mean of
+    those in (T/2, 3T/4] by at most tol·scale (scale: the cell's ceiling, e.g. the planner's return), each
+    quarter holding at least `min_points` evaluations. Returns the smallest evaluated T at which this holds
+    and keeps holding at every later evaluation step of the curve; None if the curve's own end is not flat.
+    """
+    t = np.asarray(steps, dtype=float)
+    r = np.asarray(returns, dtype=float)
+    if t.shape != r.shape or t.ndim != 1 or np.any(np.diff(t) <= 0):
+        raise ValueError("flat_from: steps and returns must be 1-D, of equal length, steps increasing")
+    flat = []
+    for end in t:
+        last, prev = r[(t > 0.75 * end) & (t <= end)], r[(t > 0.5 * end) & (t <= 0.75 * end)]
+        flat.append(len(last) >= min_points and len(prev) >= min_points
+                    and abs(last.mean() - prev.mean()) <= tol * scale)
+    if not flat or not flat[-1]:
+        return None
+    i = len(flat) - 1
+    while i > 0 and flat[i - 1]:
+        i -= 1
+    return int(t[i])
+
+
 def evaluate_tasks(policy_for: Callable[[str], Policy], context: str | envs.Context, tasks: Sequence[str],
                    episodes: int, seed: int, env_cfg: EnvConfig) -> dict[str, np.ndarray]:
     """Per-episode returns {task: [episodes]} of the policy `policy_for(task)` on each task in `context`."""

@@ -32,7 +32,10 @@ fused Adam, stepped through `adam_step` on gradients from torch.autograd.grad, w
 encoder and the critic (nothing between the encoder's gradient and the critic's step reads the live
 encoder); AvgL1Norm with a hand-written backward; layers on concatenated inputs as sums of per-input
 products (`_linear_cat`: no input gradient for the frozen z_s, z_sa); ELU in place, and without gradients
-as max(x, exp(min(x, 0)) - 1) instead of the costlier expm1.
+as max(x, exp(min(x, 0)) - 1) instead of the costlier expm1. With `compile: true`, the encoder, target and
+critic computations form one compiled graph and the actor loss another (torch.compile fuses the element-wise
+work; the matrix products stay MKL's): 1.2x over eager on one CPU thread, after about a minute of compiling
+per process, with float-rounding differences only (tests/test_td7.py).
 
 Randomness (initialisation, batches, target-policy noise) comes from the seed and a checkpointed
 torch.Generator, so an interrupted and resumed `train` ends with exactly the parameters of an
@@ -46,7 +49,6 @@ import csv
 import dataclasses
 import io
 import math
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
@@ -557,7 +559,7 @@ class TD7Agent:
         self._params = {k: list(getattr(self, k).parameters()) for k in ("encoder", "critic", "actor")}
         for name in ("_critic_step", "_actor_loss"):
             fn = getattr(self, name + "_eager")
-            setattr(self, name, torch.compile(fn, dynamic=False, mode=os.environ.get("TD7_COMPILE_MODE") or None) if cfg.compile else fn)
+            setattr(self, name, torch.compile(fn, dynamic=False) if cfg.compile else fn)
         self.value_clip = ValueClip(self.device)
         self.generator = torch.Generator(device=self.device)
         self.generator.manual_seed(cfg.seed + 1)

@@ -220,6 +220,19 @@ def test_cached_collection_is_reused_and_a_changed_setting_invalidates_it(tmp_pa
     assert len(list(tmp_path.glob("*.npz"))) == 2 and len(lock) == 1000
 
 
+def test_cached_collection_is_recollected_after_a_change_to_the_code_it_runs(tmp_path, scratch_lib):
+    """The cache key holds the digest of data.py and what it imports: an edit of a function the collection
+    runs (in a scratch copy of the package) collects afresh; an edit of a module it does not import does not."""
+    cfg = data.DataConfig(n_envs=2, seed=0, agent="random")
+    ctx = envs.get_context("train")
+    assert "from_cache" not in data.collect_cached(ctx, 500, cfg, tmp_path, progress=False).timing
+    scratch_lib.edit("td7", "    return x / x.abs()", "    return 2 * x / x.abs()")
+    assert data.collect_cached(ctx, 500, cfg, tmp_path, progress=False).timing["from_cache"]
+    scratch_lib.edit("envs", "\ndef ", "\ndef _new_helper():\n    return 1\n\n\ndef ")
+    again = data.collect_cached(ctx, 500, cfg, tmp_path, progress=False)
+    assert "from_cache" not in again.timing and len(list(tmp_path.glob("train-random-*.npz"))) == 2
+
+
 def test_collect_many_in_workers_equals_serial(tmp_path):
     cfg = data.DataConfig(n_envs=2, seed=0, rnd=TINY, workers=2)
     jobs = [(envs.get_context("train"), 2000, None), (envs.get_context("top_left"), 2000, None),

@@ -65,6 +65,24 @@ def test_cached_point_reuses_a_finished_point_and_rekeys_on_changed_inputs(point
     assert common.read_json(path)["records"] == [{"return": 5.1}]
 
 
+
+def test_cached_point_is_recomputed_after_a_change_to_the_code_it_runs(point_and_settings, tmp_path, monkeypatch,
+                                                                       scratch_lib):
+    """The key holds the digest of dataset_size.py and what it imports (classifiers, cfb, fb, ...): an edit of a
+    function a point runs (in a scratch copy of the package) recomputes it; an edit of td7.py, which no point
+    imports, does not."""
+    point, settings = point_and_settings
+    calls = []
+    monkeypatch.setattr(dataset_size, "run_point", lambda p, s: calls.append(p) or {"size": p.size, "records": []})
+    cache = tmp_path / "cache"
+    dataset_size.cached_point(point, settings, cache)
+    scratch_lib.edit("td7", "    return x / x.abs()", "    return 2 * x / x.abs()")
+    dataset_size.cached_point(point, settings, cache)
+    assert len(calls) == 1
+    scratch_lib.edit("classifiers", "\ndef ", "\ndef _new_helper():\n    return 1\n\n\ndef ")
+    dataset_size.cached_point(point, settings, cache)
+    assert len(calls) == 2 and len(list(cache.glob("*.json"))) == 2
+
 def test_missing_input_file_names_the_file(point_and_settings, tmp_path):
     point, settings = point_and_settings
     with pytest.raises(FileNotFoundError, match="seed7.pt"):

@@ -1,40 +1,20 @@
 """dvc.yaml lists, for every stage, each cfb_lib module its notebook imports (directly or through other
 modules), so that editing a module re-runs exactly the stages that use it."""
 
-import ast
 from pathlib import Path
 
+import pytest
 import yaml
+
+from cfb_lib import common
 
 ROOT = Path(__file__).resolve().parents[1]
 LIB = ROOT / "cfb_lib"
 
 
-def _imports(tree: ast.AST) -> set[str]:
-    """cfb_lib modules named by the imports anywhere in `tree` (function-level imports included)."""
-    found = set()
-    for node in ast.walk(tree):
-        if isinstance(node, ast.ImportFrom) and node.module and node.module.split(".")[0] == "cfb_lib":
-            if node.module == "cfb_lib":
-                found |= {a.name for a in node.names}
-            else:
-                found.add(node.module.split(".")[1])
-        elif isinstance(node, ast.Import):
-            for a in node.names:
-                parts = a.name.split(".")
-                if parts[0] == "cfb_lib":
-                    found.add(parts[1] if len(parts) > 1 else "__init__")
-    return {m for m in found if (LIB / f"{m}.py").exists()}
-
-
 def closure(path: Path) -> set[str]:
-    todo, seen = list(_imports(ast.parse(path.read_text()))), set()
-    while todo:
-        m = todo.pop()
-        if m not in seen:
-            seen.add(m)
-            todo += _imports(ast.parse((LIB / f"{m}.py").read_text()))
-    return seen
+    """The cfb_lib modules a file (a notebook or a module) uses, directly or through other modules."""
+    return set(common.module_closure(common.imported_modules(path.read_text())))
 
 
 def test_closure_follows_function_level_imports():
@@ -55,3 +35,54 @@ def test_every_stage_lists_the_modules_its_notebook_uses():
         needed = {f"cfb_lib/{m}.py" for m in closure(ROOT / entry)}
         missing = sorted(needed - set(stage["deps"]))
         assert not missing, f"stage {name!r}: dvc.yaml deps miss {missing} (imported by {entry})"
+
+
+def test_code_digest_follows_the_code_a_module_runs(scratch_lib):
+    """A function used by the collection changes its digest; an unrelated module, a comment, a docstring or
+    the layout do not."""
+    base = common.code_digest(["data"])
+    assert base == common.code_digest(["data"], lib=LIB)  # the copy holds the same code
+    scratch_lib.edit("td7", "    return x / x.abs()", "    return 2 * x / x.abs()")  # not imported by data
+    scratch_lib.edit("data", '"""Reward-free exploration', '# a new comment\n"""Reward-free, exploration')
+    scratch_lib.edit("rnd", "import dataclasses\n", "import dataclasses\n\n\n")
+    assert common.code_digest(["data"]) == base
+    scratch_lib.edit("envs", "\ndef ", "\ndef _new_helper():\n    return 1\n\n\ndef ")  # imported by data
+    assert common.code_digest(["data"]) != base
+    with pytest.raises(FileNotFoundError, match="no_such_module"):
+        common.code_digest(["no_such_module"])
+
+
+def test_record_deps_keeps_outputs_and_clears_a_code_only_change(tmp_path):
+    """tools/dvc_record_deps.py: after an edit of a stage's code dependency, the stage is out of date; recording
+    its dependencies makes `dvc repro --allow-missing --dry` skip it, also with its output deleted; the
+    output's recorded hash stays the one of the original run, and so does a downstream stage's record of it
+    (an output that differs in the workspace is never written into the lock)."""
+    import subprocess
+    import sys
+
+    def run(*cmd):
+        return subprocess.run(cmd, cwd=tmp_path, check=True, capture_output=True, text=True).stdout
+
+    dvc = [sys.executable, "-m", "dvc"]
+    run(*dvc, "init", "--no-scm", "-q")
+    (tmp_path / "code.py").write_text("print('v1')\n")
+    (tmp_path / "params.yaml").write_text("k: 1\n")
+    (tmp_path / "dvc.yaml").write_text("stages:\n  s:\n    cmd: python -c \"open('out.txt', 'w').write('x')\"\n"
+                                       "    deps: [code.py]\n    params: [k]\n    outs: [out.txt]\n"
+                                       "  t:\n    cmd: python -c \"open('t.txt', 'w').write(open('out.txt').read())\"\n"
+                                       "    deps: [out.txt]\n    outs: [t.txt]\n")
+    run(*dvc, "repro", "-q")
+    lock = yaml.safe_load((tmp_path / "dvc.lock").read_text())["stages"]
+    (tmp_path / "code.py").write_text("print('v1')  # a comment\n")
+    (tmp_path / "out.txt").write_text("another run's output")
+    assert "Running stage 's'" in run(*dvc, "repro", "--allow-missing", "--dry")
+    out = run(sys.executable, str(ROOT / "tools" / "dvc_record_deps.py"))
+    assert "recorded the dependencies of s" in out
+    new = yaml.safe_load((tmp_path / "dvc.lock").read_text())["stages"]
+    assert new["s"]["outs"] == lock["s"]["outs"] and new["s"]["deps"] != lock["s"]["deps"]
+    assert new["s"]["params"] == lock["s"]["params"] and new["t"] == lock["t"]
+    (tmp_path / "out.txt").unlink()
+    (tmp_path / "t.txt").unlink()
+    assert "Running stage" not in run(*dvc, "repro", "--allow-missing", "--dry")
+    with pytest.raises(subprocess.CalledProcessError):
+        run(sys.executable, str(ROOT / "tools" / "dvc_record_deps.py"), "no_such_stage")

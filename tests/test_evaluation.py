@@ -126,3 +126,20 @@ def test_value_map_ascent_finds_out_a_myopic_map():
         assert ev.value_map_ascent(lambda o: -exact(o), "train", task) < 0.1  # only dead ends go down
     with pytest.raises(ValueError, match="region"):
         ev.true_values("train", "reach_top_left", region="walls")
+
+
+def test_flat_from_hand_computed():
+    steps = [4, 8, 12, 16, 20, 24, 28, 32]
+    rising = [0, 100, 200, 300, 400, 500, 600, 700]  # quarter means differ by 200 (scale 1000: 0.2) from T = 28
+    assert ev.flat_from(steps, rising, scale=1000) is None
+    # T = 28: (21, 28] = [500, 600] vs (14, 21] = [300, 400]; before T = 28 a quarter holds under 2 points
+    assert ev.flat_from(steps, rising, scale=1000, tol=0.25) == 28
+    plateau = [0, 300, 600, 900, 900, 910, 890, 905]
+    # T=16: last (12,16] = [900], prev (8,12] = [600]: 1 point each, too few; T=24: (18,24] = [900, 910] vs
+    # (12,18] = [900]: too few; T=28: (21,28] = [910, 890] vs (14,21] = [900, 900] -> |900 - 900| = 0: flat;
+    # T=32: (24,32] = [890, 905] vs (16,24] = [900, 910] -> 7.5 <= 100: flat
+    assert ev.flat_from(steps, plateau, scale=1000) == 28
+    relapse = plateau[:-1] + [400]  # flat at 28, not at 32: the end decides
+    assert ev.flat_from(steps, relapse, scale=1000) is None
+    with pytest.raises(ValueError, match="increasing"):
+        ev.flat_from([4, 4], [0, 0], scale=1)
