@@ -328,7 +328,7 @@ def delta_r_report(delta_r: np.ndarray, impossible: np.ndarray, inside: np.ndarr
     bad, ins = np.asarray(impossible, dtype=bool).reshape(-1), np.asarray(inside, dtype=bool).reshape(-1)
     if not (dr.shape == bad.shape == ins.shape):
         raise ValueError(f"delta_r {dr.shape}, impossible {bad.shape} and inside {ins.shape} must have one length")
-    out = {f"{k}": v for k, v in delta_r_check(dr, bad).items()}
+    out = dict(delta_r_check(dr, bad))
     for name, subset in (("inside", bad & ins), ("outside", bad & ~ins)):
         keep = subset | ~bad  # this subset of the changed labels against every unchanged one
         sub = delta_r_check(dr[keep], subset[keep])

@@ -290,9 +290,11 @@ def make_xml(context: Context, task: str) -> str:
 
 
 class MazeReach(base.Task):
-    """Reach `task`'s target in `context`; spawn uniform in the top-left square, zero velocity.
+    """Reach `task`'s target in `context`; each episode starts at zero velocity, at a position drawn by
+    `starts`: "spawn" (uniform in the top-left square, as ExORL) or "free" (uniform over the reachable free
+    space; the default profile's test-context collections).
 
-    The spawn is drawn from the task's own seeded RandomState (ExORL used the global numpy RNG), and
+    Positions are drawn from the task's own seeded RandomState (ExORL used the global numpy RNG), and
     re-drawn where the ball would overlap an obstacle.
     """
 
