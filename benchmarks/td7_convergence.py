@@ -40,7 +40,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("records", nargs="+")
     ap.add_argument("--table", default="results/table1.csv", help="the planner's returns (method 'planner')")
-    ap.add_argument("--figure", default="td7_convergence")
+    ap.add_argument("--figure", default="td7_convergence", help="figure name (written under --folder)")
+    ap.add_argument("--folder", default="figures")
     a = ap.parse_args()
     df = load(a.records)
     t1 = pd.read_csv(a.table)
@@ -49,7 +50,7 @@ def main() -> None:
     print("| cell | interval | updates | final IQM | / planner | last-quarter mean | flat from | ms / update |")
     print("|---|---|---|---|---|---|---|---|")
     for c, t in cells:
-        for r in df[(df.context == c) & (df.task == t)].sort_values("interval").itertuples():
+        for r in df[(df.context == c) & (df.task == t)].sort_values(["interval", "steps"]).itertuples():
             steps = [e["step"] for e in r.evals]
             rets = [e["return"] for e in r.evals]
             last = np.mean([x for s, x in zip(steps, rets) if s > 0.75 * r.steps])
@@ -59,24 +60,37 @@ def main() -> None:
     n = len(cells)
     cols = min(3, n)
     rows = -(-n // cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 2.8 * rows), squeeze=False, sharex=True)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.7 * cols, 2.9 * rows), squeeze=False, sharex=True)
+    colors = {25: "tab:blue", 250: "tab:orange"}
+    xmax = df.steps.max() / 1000
     for ax, (c, t) in zip(axes.flat, cells):
-        for r in df[(df.context == c) & (df.task == t)].sort_values("interval").itertuples():
+        for r in df[(df.context == c) & (df.task == t)].sort_values(["interval", "steps"]).itertuples():
             steps = np.array([e["step"] for e in r.evals]) / 1000
-            ax.plot(steps, [e["return"] for e in r.evals], marker="o", ms=3,
-                    label=f"interval {r.interval} (IQM {r.final_iqm:.0f})")
-        ax.axhline(planner[(c, t)], color="k", lw=1, ls="--", label="planner")
-        ax.axhline(0.8 * planner[(c, t)], color="gray", lw=1, ls=":", label="0.8 x planner")
+            rets = [e["return"] for e in r.evals]
+            color = colors.get(r.interval, "tab:green")
+            ls = "-" if r.steps == df.steps.min() else "--"
+            ax.plot(steps, rets, marker="o", ms=2.5, lw=1.2, color=color, ls=ls)
+            ax.annotate(f"{r.final_iqm:.0f}", (steps[-1], rets[-1]), xytext=(4, 0), textcoords="offset points",
+                        color=color, fontsize=7, va="center")
+        ax.axhline(planner[(c, t)], color="k", lw=1, ls="--")
+        ax.axhline(0.8 * planner[(c, t)], color="gray", lw=1, ls=":")
         ax.set_title(f"{plots.context_title(c)}: {t.replace('_', ' ')}")
         ax.set_ylim(-20, 1000)
+        ax.set_xlim(0, xmax * 1.1)
         ax.set_xlabel("updates (thousands)")
         ax.set_ylabel("return (5 episodes)")
-        ax.legend(fontsize=7, loc="upper left")
     for ax in axes.flat[n:]:
         ax.axis("off")
-    fig.suptitle("Offline TD7, seed 0: return during training against the planner", y=1.0)
-    fig.tight_layout()
-    for p in plots.savefig(fig, a.figure):
+    handles = [plt.Line2D([], [], color=col, marker="o", ms=3, label=f"target copy every {iv}")
+               for iv, col in colors.items() if iv in set(df.interval)]
+    if df.steps.nunique() > 1:
+        handles.append(plt.Line2D([], [], color="gray", ls="--", label=f"longer run ({df.steps.max() // 1000}k)"))
+    handles += [plt.Line2D([], [], color="k", ls="--", label="planner"),
+                plt.Line2D([], [], color="gray", ls=":", label="0.8 x planner")]
+    fig.legend(handles=handles, loc="lower center", ncol=len(handles), frameon=False, bbox_to_anchor=(0.5, -0.01))
+    fig.suptitle("Offline TD7 (seed 0), return during training; number: final IQM over 10 rollouts", y=0.995)
+    fig.tight_layout(rect=(0, 0.05, 1, 1))
+    for p in plots.savefig(fig, a.figure, a.folder):
         print("wrote", p)
 
 
