@@ -1,4 +1,7 @@
-# make reproduce : create .venv from environment.lock, install cfb_lib, register the `cfb` kernel, dvc repro
+# make restore   : create .venv, then put the committed run's datasets, models and training state from the
+#                  artifact store (data/store, tracked by git) into data/ (dvc pull; no network)
+# make reproduce : create .venv from environment.lock, install cfb_lib, register the `cfb` kernel, restore, dvc repro
+# make store     : copy new stage outputs and tracked checkpoints into the store, drop superseded objects
 # make test      : the same set-up, then the test suite (unit tests, notebooks and the smoke pipeline)
 # make repro STAGE=fb@0 : the same set-up, then dvc repro of one stage (and what it needs)
 # make sweep     : the same set-up, then the out-of-date stages side by side on Ray (RAY_ADDRESS joins a cluster)
@@ -13,7 +16,7 @@ export PATH := $(CURDIR)/$(VENV)/bin:$(PATH)
 export DVC_NO_ANALYTICS := 1
 export MUJOCO_GL := disable
 
-.PHONY: setup test reproduce repro sweep profile clean-venv
+.PHONY: setup test restore store reproduce repro sweep profile clean-venv
 
 $(STAMP):
 	$(PYTHON) -c 'import sys; assert sys.version_info[:2] == (3, 11), "Python 3.11 is required"'
@@ -29,7 +32,13 @@ setup: $(STAMP)
 test: setup
 	$(VENV)/bin/python -m pytest -q
 
-reproduce: setup
+restore: setup
+	$(VENV)/bin/python -m cfb_lib.store restore
+
+store: setup
+	$(VENV)/bin/python -m cfb_lib.store push
+
+reproduce: restore
 	$(VENV)/bin/dvc repro
 
 repro: setup

@@ -20,7 +20,8 @@ import numpy as np
 import torch
 
 from cfb_lib import config, envs
-from cfb_lib.data import DataConfig, collect, machine_info
+from cfb_lib.common import machine_info
+from cfb_lib.data import DataConfig, collect
 from cfb_lib.rnd import RNDAgent
 
 

@@ -112,7 +112,7 @@ def main() -> None:
                     rows = [x for x in rows if (x["setting"], x["form"], x["seed"], x["context"], x.get("fb_seed"))
                             != (setting, form, seed, ctx.name, row["fb_seed"])] + [row]
                     print(json.dumps(row), flush=True)
-                common.write_json(out_path, {"rows": rows, "settings": SETTINGS, **data.machine_info()})
+                common.write_json(out_path, {"rows": rows, "settings": SETTINGS, **common.machine_info()})
                 print(f"{setting} seed {seed} {ctx.name}: {time.perf_counter() - t0:.0f} s", flush=True)
 
 

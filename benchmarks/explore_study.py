@@ -54,7 +54,7 @@ def main() -> None:
            "room_share": {k: round(v, 4) for k, v in data_lib.room_share(ds).items()},
            **({"target_room_share": round(data_lib.room_share(ds)[data_lib.target_room(ctx.task)], 4)}
               if ctx.task else {}),
-           **data_lib.machine_info()}
+           **common.machine_info()}
     common.write_json(a.out, rec)
     print(json.dumps(rec))
 

@@ -114,7 +114,7 @@ def main() -> None:
     common.write_json(a.out, {"set": a.set, "steps": a.steps, "seed": a.seed, "threads": a.threads,
                               "ms_per_update": round(1e3 * (seconds - eval_seconds[0]) / a.steps, 1),
                               "wall_seconds": round(seconds, 1), "evaluations": evals,
-                              **data.machine_info()})
+                              **common.machine_info()})
 
 
 if __name__ == "__main__":

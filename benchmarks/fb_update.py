@@ -8,7 +8,8 @@ Prints the median ms per update over `--steps` timed updates (after `--warmup` u
 GFLOP/s this achieves, and the machine's fp32 (and bf16) GEMM GFLOP/s, measured with a big torch.mm before and
 after the updates (the median of both series; the peak varies with the load of the machine). `--variants`
 times rewrites of the fp32 update beside the library's own in one run: `fused_heads` (the two F heads as one
-matmul, then batched matmuls) and `compile` (torch.compile of the whole update).
+matmul, then batched matmuls) and `compile` (the library's `fb.compile: true`: torch.compile of the update's
+two loss computations; its compile time is in the warm-up, so give it `--warmup 20`).
 
 FLOP count (matmuls only; 1 MAC = 2 FLOP; n = batch, d = z_dim; a Linear(i, o) costs i*o MAC per sample):
   forward                     1x  every Linear that runs
@@ -117,20 +118,20 @@ VARIANTS = ("eager", "fused_heads", "compile")
 def time_updates(cfg: FBConfig, warmup: int, steps: int, n_data: int = 100_000,
                  variant: str = "eager") -> tuple[list[float], FBAgent]:
     """ms of `steps` updates after `warmup` ones; variant 'fused_heads' swaps ForwardMap.forward for
-    `fused_heads_forward`, 'compile' wraps the update in torch.compile (its compile time is in the warm-up)."""
+    `fused_heads_forward`, 'compile' sets the library's `compile` (its compile time is in the warm-up)."""
     original = ForwardMap.forward
     if variant == "fused_heads":
         ForwardMap.forward = fused_heads_forward
     try:
-        return _time_updates(cfg, warmup, steps, n_data, variant == "compile")
+        if variant == "compile":
+            cfg = dataclasses.replace(cfg, compile=True)
+        return _time_updates(cfg, warmup, steps, n_data)
     finally:
         ForwardMap.forward = original
 
 
-def _time_updates(cfg: FBConfig, warmup: int, steps: int, n_data: int, compiled: bool) -> tuple[list[float], FBAgent]:
+def _time_updates(cfg: FBConfig, warmup: int, steps: int, n_data: int) -> tuple[list[float], FBAgent]:
     agent = FBAgent(cfg, "cpu")
-    if compiled:
-        agent.update = torch.compile(agent.update)
     gen = torch.Generator().manual_seed(0)
     obs = torch.rand(n_data, cfg.arch.obs_dim) * 0.6 - 0.3
     act = torch.rand(n_data, cfg.arch.action_dim) * 2 - 1

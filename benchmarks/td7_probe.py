@@ -91,7 +91,7 @@ def main() -> None:
     record = {"context": a.context, "task": task, "set": a.set, "steps": a.steps, "seed": a.seed,
               "threads": a.threads, "ms_per_update": round(1e3 * (seconds - eval_seconds[0]) / a.steps, 1),
               "wall_seconds": round(seconds, 1), "evaluations": evals, "final_iqm": round(float(ev.iqm(final)), 1),
-              **data.machine_info()}
+              **common.machine_info()}
     print(record, flush=True)
     common.write_json(a.out, record)
 
@@ -100,7 +100,7 @@ def stage_run(P: dict, env, evc, seed: int, steps: int | None) -> None:
     """Train the oracles of stage td7@<seed> with the notebook's runs, folders and curve evaluation."""
     cfg = config.from_dict(td7_lib.TD7Config, {**P["td7"], "seed": seed}, "td7")
     contexts = envs.load_contexts({"contexts": P["contexts"]})
-    for ctx_name, task in td7_lib.stage_runs(contexts, config.parse_train_tasks(P["train_tasks"])):
+    for ctx_name, task in td7_lib.stage_runs(contexts, envs.parse_train_tasks(P["train_tasks"])):
         arrays = td7_lib.labelled_arrays(data.load_dataset(f"data/datasets/{ctx_name}.npz"), task, env)
         run_dir = td7_lib.stage_run_dir(cfg, ctx_name, task, arrays)
         stop = cfg.num_steps if steps is None else min(steps, cfg.num_steps)

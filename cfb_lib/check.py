@@ -18,7 +18,8 @@ import sys
 from pathlib import Path
 
 from cfb_lib import cfb, classifiers, common, data, envs, evaluation, fb, td7
-from cfb_lib.config import ConfigError, from_dict, load_params, parse_seeds, parse_train_tasks, section
+from cfb_lib.config import ConfigError, from_dict, load_params, parse_seeds, section
+from cfb_lib.envs import parse_train_tasks
 
 SECTIONS = ("runtime", "contexts", "env", "data", "seeds", "train_tasks", "evaluation", "fb", "classifiers", "cfb",
             "td7")

@@ -27,7 +27,7 @@ class ConfigError(ValueError):
 _YAML11_EXP_FLOAT = re.compile(r"^[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+$")
 
 
-def _check_type(value: Any, tp: Any, where: str) -> Any:
+def check_type(value: Any, tp: Any, where: str) -> Any:
     """Return `value` converted to `tp` where that is lossless (int -> float), else raise ConfigError."""
     origin = typing.get_origin(tp)
     args = typing.get_args(tp)
@@ -41,7 +41,7 @@ def _check_type(value: Any, tp: Any, where: str) -> Any:
             if a is type(None):
                 continue
             try:
-                return _check_type(value, a, where)
+                return check_type(value, a, where)
             except ConfigError as e:
                 errors.append(str(e))
         raise ConfigError(errors[0] if errors else f"{where}: invalid value {value!r}")
@@ -55,14 +55,14 @@ def _check_type(value: Any, tp: Any, where: str) -> Any:
         if origin is tuple and args and args[-1] is not Ellipsis:
             if len(args) != len(value):
                 raise ConfigError(f"{where}: expected {len(args)} values, got {len(value)}")
-            return tuple(_check_type(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
+            return tuple(check_type(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
         item = args[0] if args else Any
-        out = [_check_type(v, item, f"{where}[{i}]") for i, v in enumerate(value)]
+        out = [check_type(v, item, f"{where}[{i}]") for i, v in enumerate(value)]
         return tuple(out) if origin is tuple else out
     if origin is dict:
         if not isinstance(value, dict):
             raise ConfigError(f"{where}: expected a mapping, got {value!r}")
-        return {k: _check_type(v, args[1] if args else Any, f"{where}.{k}") for k, v in value.items()}
+        return {k: check_type(v, args[1] if args else Any, f"{where}.{k}") for k, v in value.items()}
     if origin is typing.Literal:
         if value not in args:
             raise ConfigError(f"{where}: {value!r} is not one of {list(args)}")
@@ -104,7 +104,7 @@ def from_dict(cls: type[T], data: dict | None, where: str = "") -> T:
             f"unknown key {where + '.' if where else ''}{unknown[0]} "
             f"(valid keys of {where or cls.__name__}: {', '.join(sorted(names))})"
         )
-    kwargs = {k: _check_type(v, hints[k], f"{where}.{k}" if where else k) for k, v in data.items()}
+    kwargs = {k: check_type(v, hints[k], f"{where}.{k}" if where else k) for k, v in data.items()}
     try:
         obj = cls(**kwargs)
     except (TypeError, ValueError) as e:
@@ -216,7 +216,7 @@ def parse_seeds(value: Any) -> list[int]:
     run twice in the statistics)."""
     if not isinstance(value, (list, tuple)) or not value:
         raise ConfigError(f"seeds: expected a non-empty list of integer seeds, got {value!r}")
-    seeds = [_check_type(v, int, f"seeds[{i}]") for i, v in enumerate(value)]
+    seeds = [check_type(v, int, f"seeds[{i}]") for i, v in enumerate(value)]
     for i, s in enumerate(seeds):
         if s < 0:
             raise ConfigError(f"seeds[{i}]: seeds must be >= 0, got {s}")
@@ -224,21 +224,6 @@ def parse_seeds(value: Any) -> list[int]:
             raise ConfigError(f"seeds: seed {s} is listed twice; each seed is one run, and a repeat would count "
                               "the same run twice in the statistics")
     return seeds
-
-
-def parse_train_tasks(value: Any) -> list[str]:
-    """The `train_tasks` section: distinct task names (the train-context rows of Table 1)."""
-    from cfb_lib import envs
-
-    if not isinstance(value, (list, tuple)):
-        raise ConfigError(f"train_tasks: expected a list of tasks, got {value!r}")
-    tasks = [_check_type(v, str, f"train_tasks[{i}]") for i, v in enumerate(value)]
-    for i, t in enumerate(tasks):
-        if t not in envs.TARGETS:
-            raise ConfigError(f"train_tasks[{i}]: unknown task {t!r} (tasks: {', '.join(envs.TASKS)})")
-        if t in tasks[:i]:
-            raise ConfigError(f"train_tasks: task {t!r} is listed twice")
-    return tasks
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -1,8 +1,9 @@
 """Reward-free exploration datasets: collection, file format, ExORL loader, sub-samples and coverage.
 
 A dataset is one compressed `.npz` per context with the transitions (observation, action,
-next_observation), the physics state at each observation, the episode index and step, and a JSON
-metadata record. Rewards are not stored: any task's reward is computed from (next_observation, action)
+next_observation), the episode index and step, and a JSON metadata record. On disk next_observation is
+stored only where it is not the next row's observation (an episode's last transition; every row of a
+random sub-sample), so a 1M-transition file holds each state once (`FILE_FORMAT`). Rewards are not stored: any task's reward is computed from (next_observation, action)
 by `cfb_lib.envs.reward`, so one dataset serves every task and every reward.
 """
 
@@ -12,7 +13,6 @@ import dataclasses
 import glob
 import json
 import os
-import platform
 import subprocess
 import time
 from pathlib import Path
@@ -33,7 +33,6 @@ SCHEMA = {
     "observation": ((OBS_DIM,), np.float32),
     "action": ((ACTION_DIM,), np.float32),
     "next_observation": ((OBS_DIM,), np.float32),
-    "physics": ((4,), np.float64),
     "episode": ((), np.int32),
     "step": ((), np.int32),
 }
@@ -97,7 +96,6 @@ class Dataset:
     observation: np.ndarray  # [N, 4] float32
     action: np.ndarray  # [N, 2] float32
     next_observation: np.ndarray  # [N, 4] float32
-    physics: np.ndarray  # [N, 4] float64, physics state at `observation`
     episode: np.ndarray  # [N] int32
     step: np.ndarray  # [N] int32, time step within the episode
     meta: dict = dataclasses.field(default_factory=dict)
@@ -132,10 +130,36 @@ class DatasetError(ValueError):
     """A dataset file is missing, corrupt or does not match the expected format."""
 
 
+FILE_FORMAT = "cfb_lib.data.dataset/2"
+"""on-disk layout: SCHEMA's arrays but next_observation, replaced by `tail_index` [K] int64 (the rows whose
+next_observation is not the next row's observation) and `tail_next_observation` [K, 4] float32 (theirs)"""
+
+
+def pack_next_observation(observation: np.ndarray, next_observation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(tail_index [K], tail_next_observation [K, 4]): the rows of next_observation not equal, bit for bit,
+    to the next row's observation, and their values; `unpack_next_observation` rebuilds the array exactly."""
+    follows = np.zeros(len(observation), dtype=bool)  # [N] next_observation[i] is observation[i + 1]
+    follows[:-1] = (next_observation[:-1].view(np.uint32) == observation[1:].view(np.uint32)).all(axis=1)
+    tail = np.flatnonzero(~follows).astype(np.int64)
+    return tail, next_observation[tail]
+
+
+def unpack_next_observation(observation: np.ndarray, tail_index: np.ndarray,
+                            tail_next_observation: np.ndarray) -> np.ndarray:
+    """[N, 4] next_observation from the observation rows shifted by one and the stored tails."""
+    nxt = np.empty_like(observation)
+    nxt[:-1] = observation[1:]
+    nxt[tail_index] = tail_next_observation
+    return nxt
+
+
 def save_dataset(path: str | os.PathLike, ds: Dataset) -> Path:
-    """Validate and write `ds` atomically as a compressed .npz with its metadata as JSON."""
-    _validate(ds.arrays(), str(path))
-    return common.atomic_savez(path, **ds.arrays(), meta=np.array(json.dumps(ds.meta, sort_keys=True)))
+    """Validate and write `ds` atomically as a compressed .npz (`FILE_FORMAT`) with its metadata as JSON."""
+    arrays = ds.arrays()
+    _validate(arrays, str(path))
+    tail, tail_next = pack_next_observation(arrays["observation"], arrays.pop("next_observation"))
+    return common.atomic_savez(path, **arrays, tail_index=tail, tail_next_observation=tail_next,
+                               format=np.array(FILE_FORMAT), meta=np.array(json.dumps(ds.meta, sort_keys=True)))
 
 
 def _validate(arrays: dict[str, np.ndarray], name: str) -> None:
@@ -165,6 +189,13 @@ def load_dataset(path: str | os.PathLike) -> Dataset:
             arrays = {k: f[k] for k in f.files}
     except Exception as e:  # noqa: BLE001 - zip/pickle/format errors, re-raised with the file name
         raise DatasetError(f"{path}: not a readable .npz dataset ({type(e).__name__}: {e})") from e
+    if "next_observation" not in arrays and {"tail_index", "tail_next_observation", "observation"} <= set(arrays):
+        tail, tail_next = arrays.pop("tail_index"), arrays.pop("tail_next_observation")
+        n = len(arrays["observation"])
+        if tail.ndim != 1 or tail.dtype.kind not in "iu" or len(tail) != len(tail_next) or len(tail) == 0 \
+                or tail.min() < 0 or tail.max() >= n or tail[-1] != n - 1:
+            raise DatasetError(f"{path}: tail_index / tail_next_observation are inconsistent with {n} rows")
+        arrays["next_observation"] = unpack_next_observation(arrays["observation"], tail, tail_next)
     _validate(arrays, str(path))
     try:
         meta = json.loads(str(arrays.pop("meta"))) if "meta" in arrays else {}
@@ -174,7 +205,8 @@ def load_dataset(path: str | os.PathLike) -> Dataset:
 
 
 def load_exorl(folder: str | os.PathLike, max_episodes: int | None = None) -> Dataset:
-    """ExORL's RND buffer: per-episode .npz files (observation/action/reward/discount/physics, row 0 a dummy).
+    """ExORL's RND buffer: per-episode .npz files (observation/action/reward/discount/physics, row 0 a dummy;
+    physics, which repeats the observation in float64, is not kept).
 
     Transition t (t = 1..T) is (observation[t-1], action[t], observation[t]); files are read in sorted name
     order (collection order). Stored rewards are ignored: rewards are recomputed from (s', a).
@@ -188,19 +220,17 @@ def load_exorl(folder: str | os.PathLike, max_episodes: int | None = None) -> Da
     for ep, fname in enumerate(files):
         try:
             with np.load(fname, allow_pickle=False) as f:
-                obs, act, phys = f["observation"], f["action"], f["physics"]
+                obs, act = f["observation"], f["action"]
         except KeyError as e:
             raise DatasetError(f"{fname}: ExORL episode lacks key {e}") from e
         except Exception as e:  # noqa: BLE001
             raise DatasetError(f"{fname}: unreadable ExORL episode ({type(e).__name__}: {e})") from e
-        if obs.ndim != 2 or obs.shape[1] != OBS_DIM or act.shape != (len(obs), ACTION_DIM) or len(phys) != len(obs):
-            raise DatasetError(f"{fname}: unexpected shapes observation {obs.shape}, action {act.shape}, "
-                               f"physics {phys.shape}")
+        if obs.ndim != 2 or obs.shape[1] != OBS_DIM or act.shape != (len(obs), ACTION_DIM):
+            raise DatasetError(f"{fname}: unexpected shapes observation {obs.shape}, action {act.shape}")
         T = len(obs) - 1
         parts["observation"].append(obs[:-1].astype(np.float32))
         parts["action"].append(act[1:].astype(np.float32))
         parts["next_observation"].append(obs[1:].astype(np.float32))
-        parts["physics"].append(phys[:-1, :4].astype(np.float64))
         parts["episode"].append(np.full(T, ep, np.int32))
         parts["step"].append(np.arange(T, dtype=np.int32))
     arrays = {k: np.concatenate(v) for k, v in parts.items()}
@@ -336,7 +366,6 @@ def collect(context: str | envs.Context, steps: int, n_envs: int = 16, seed: int
             action = torch.rand((n_envs, ACTION_DIM), generator=gen).numpy() * 2 - 1
         else:
             action = learner.act(torch.as_tensor(obs, device=dev)).cpu().numpy()
-        ep["physics"][active, t] = venv.physics_states(active)
         next_obs = venv.step_some(active, action[active])
         ep["observation"][active, t], ep["action"][active, t] = obs[active], action[active]
         ep["next_observation"][active, t] = next_obs
@@ -370,20 +399,8 @@ def collect(context: str | envs.Context, steps: int, n_envs: int = 16, seed: int
     if starts != "spawn":  # recorded only when not the default, so spawn-start files keep their bytes
         meta["starts"] = starts
     ds = Dataset(**buf, meta=meta)
-    ds.timing = {"seconds": round(time.perf_counter() - t0, 2), **machine_info()}
+    ds.timing = {"seconds": round(time.perf_counter() - t0, 2), **common.machine_info()}
     return ds
-
-
-def machine_info() -> dict:
-    """CPU model and torch thread count: every reported time says where it was measured."""
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as fh:
-            cpu = next((ln.split(":", 1)[1].strip() for ln in fh if ln.startswith("model name")), cpu)
-    except OSError:
-        pass
-    return {"cpu": cpu, "cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
-            "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None}
 
 
 def collect_cached(context: envs.Context, steps: int, cfg: DataConfig, cache_dir: str | os.PathLike,

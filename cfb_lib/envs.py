@@ -22,6 +22,8 @@ from dm_control.rl import control  # noqa: E402
 from dm_control.suite import base  # noqa: E402
 from dm_control.utils import rewards as dm_rewards  # noqa: E402
 
+from cfb_lib.config import ConfigError, check_type, load_params  # noqa: E402
+
 # --- Geometry (metres), as in ExORL's point_mass_maze ------------------------------------------------
 ARENA_HALF = 0.3  # outer walls at x, y = +-0.3
 JOINT_RANGE = 0.29  # slide-joint limit of the ball centre
@@ -173,9 +175,7 @@ def context_from_dict(name: str, spec: dict) -> Context:
 def load_contexts(params: dict | None = None) -> dict[str, Context]:
     """All contexts of params.yaml's `contexts` section (the repository's params.yaml by default)."""
     if params is None:
-        from cfb_lib import config
-
-        params = config.load_params()
+        params = load_params()
     spec = params.get("contexts")
     if spec is None:
         raise ValueError("params.yaml has no `contexts` section")
@@ -189,6 +189,19 @@ def load_contexts(params: dict | None = None) -> dict[str, Context]:
         if c.name != "train" and c.task is None:
             raise ValueError(f"context {c.name!r}: a test context needs a task (one of {', '.join(TASKS)})")
     return contexts
+
+
+def parse_train_tasks(value: Any) -> list[str]:
+    """The `train_tasks` section: distinct task names (the train-context rows of Table 1)."""
+    if not isinstance(value, (list, tuple)):
+        raise ConfigError(f"train_tasks: expected a list of tasks, got {value!r}")
+    tasks = [check_type(v, str, f"train_tasks[{i}]") for i, v in enumerate(value)]
+    for i, t in enumerate(tasks):
+        if t not in TARGETS:
+            raise ConfigError(f"train_tasks[{i}]: unknown task {t!r} (tasks: {', '.join(TASKS)})")
+        if t in tasks[:i]:
+            raise ConfigError(f"train_tasks: task {t!r} is listed twice")
+    return tasks
 
 
 def get_context(context: str | Context, params: dict | None = None) -> Context:
@@ -401,11 +414,6 @@ class VectorEnv:
         obs = self._obs()
         rew = reward(self.task, obs, actions, self.reward_kind, self.margin)
         return obs, rew, self.t >= EPISODE_STEPS
-
-    def physics_states(self, idx: Sequence[int] | None = None) -> np.ndarray:
-        """[n, 4] float64 physics states (qpos x, y, qvel x, y), of the environments `idx` if given."""
-        chosen = self.envs if idx is None else [self.envs[i] for i in idx]
-        return np.stack([e.physics.get_state() for e in chosen])
 
     def reset_some(self, idx: Sequence[int]) -> np.ndarray:
         """Reset only the environments `idx` (each one's own seeded start): their observations [k, 4]."""

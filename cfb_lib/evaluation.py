@@ -13,7 +13,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from cfb_lib import envs
+from cfb_lib import envs, planner
 
 Policy = Callable[[np.ndarray], np.ndarray]
 
@@ -212,8 +212,6 @@ DETOUR_FACTOR = 1.2
 def _value_grid(context: envs.Context, task: str, cell: float, region: str):
     """The planner's free-path grid: X, Y [ny, nx] cell centres, dist [ny, nx] free path (m), ok (reachable,
     finite path) and sel (ok, restricted to `region`)."""
-    from cfb_lib import planner
-
     if region not in ("all", "detour"):
         raise ValueError(f"region must be 'all' or 'detour', got {region!r}")
     xs, ys = envs.grid_centers(cell)
@@ -290,3 +288,23 @@ def value_map_ascent(value_fn: Callable[[np.ndarray], np.ndarray], context: str 
             counted += 1
             right += best_d < dist[y, x]
     return float(right / counted) if counted else float("nan")
+
+
+def calibration_table(contexts: dict[str, envs.Context], episodes: int = 20, seed: int = 0,
+                      margin: float = envs.DEFAULT_DENSE_MARGIN) -> list[dict]:
+    """Mean return of the planner and the straight-line controller for every (context, task) and reward.
+
+    Each controller is rolled out once per (context, task); the returns under every reward are computed
+    from the recorded (next state, action) pairs, which is exact because rewards are functions of them.
+    """
+    rows = []
+    for name, ctx in contexts.items():
+        for task in envs.TASKS:
+            row = {"context": name, "task": task, "context_task": ctx.task == task}
+            for ctrl, policy in (("planner", planner.shortest_path(ctx, task)), ("straight", planner.straight_line(task))):
+                out = rollout(policy, ctx, task, episodes, seed, margin=margin, record=True)
+                for kind in envs.REWARDS:
+                    r = envs.reward(task, out["obs"][:, 1:], out["actions"], kind, margin).sum(1)
+                    row[f"{ctrl}_{kind}"] = float(r.mean())
+            rows.append(row)
+    return rows

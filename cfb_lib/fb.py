@@ -13,7 +13,10 @@ smoothed actions, z mixing with B of the current (not next) batch states.
 
 Training is deterministic given `FBConfig.seed`: all sampling (batches, z, policy noise) draws from one
 torch.Generator whose state is checkpointed, so an interrupted and resumed run ends with exactly the same
-parameters as an uninterrupted one.
+parameters as an uninterrupted one. A run may be continued on another machine, CPU type or code version
+(`data/checkpoints/` travels in the artifact store, `cfb_lib.store`): every continuation is one "piece" of
+the run, recorded in the checkpoint and the model file with its update range, code digest and machine
+(`train_pieces`), and a continuation under changed training code is announced with a warning.
 """
 
 from __future__ import annotations
@@ -24,6 +27,8 @@ import csv
 import dataclasses
 import io
 import math
+import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -42,6 +47,8 @@ from cfb_lib.config import from_dict, to_dict
 LOSS_NAMES = ("fb_loss", "ortho_loss", "actor_loss")
 DATA_KEYS = ("observation", "action", "next_observation")
 CHECKPOINT_FORMAT = "cfb_lib.fb.checkpoint/1"
+TRAINING_CODE = ("fb",)
+"""the modules whose code (with what they import) a training piece records: `common.code_digest`"""
 MODEL_FORMAT = "cfb_lib.fb.model/1"
 
 
@@ -145,6 +152,12 @@ class FBConfig:
     """call eval_fn every this many updates (0: never)"""
     checkpoint_every: int = 10_000
     """write a resumable checkpoint every this many updates (0: only at the end)"""
+    compile: bool = False
+    """torch.compile the update's two loss computations (same algorithm and random draws, float-rounding
+    differences); a run may switch it on or off when resumed"""
+    snapshot_every: int = 0
+    """also keep the model every this many updates (`model_<update>.pt` in the run folder; 0: none), for
+    studies along training such as the true-Δr ceiling against updates"""
     bf16: bool = False
     """run the network forward passes under bfloat16 autocast (losses and optimiser stay in fp32)"""
     device: str = "auto"
@@ -176,6 +189,7 @@ class FBConfig:
         _require(self.log_every >= 1, "log_every", "must be >= 1", self.log_every)
         _require(self.eval_every >= 0, "eval_every", "must be >= 0", self.eval_every)
         _require(self.checkpoint_every >= 0, "checkpoint_every", "must be >= 0", self.checkpoint_every)
+        _require(self.snapshot_every >= 0, "snapshot_every", "must be >= 0", self.snapshot_every)
         _require(self.device in ("auto", "cpu", "cuda") or self.device.startswith("cuda:"), "device",
                  "must be 'auto', 'cpu' or 'cuda'", self.device)
 
@@ -335,10 +349,24 @@ def make_policy(model: FBModel, z: Tensor) -> Callable[[np.ndarray], np.ndarray]
     return policy
 
 
-def save_model(model: FBModel, path) -> Path:
-    """Save the final weights with the architecture as a plain dict (atomic)."""
-    return save_checkpoint(path, {"format": MODEL_FORMAT, "arch": dataclasses.asdict(model.arch),
-                                  "state_dict": model.state_dict()})
+PIECE_KEYS = ("from", "to", "code", "cpu", "cpu_count", "torch_threads", "cuda")
+"""what a model file keeps of each training piece: no wall times, so identical runs give identical files"""
+
+
+def save_model(model: FBModel, path, pieces: list[dict] | None = None) -> Path:
+    """Save the final weights with the architecture (and the training pieces' `PIECE_KEYS`) as a plain dict
+    (atomic); the checkpoint keeps the pieces' wall times too."""
+    state = {"format": MODEL_FORMAT, "arch": dataclasses.asdict(model.arch), "state_dict": model.state_dict()}
+    if pieces is not None:
+        state["pieces"] = [{k: p.get(k) for k in PIECE_KEYS} for p in pieces]
+    return save_checkpoint(path, state)
+
+
+def train_pieces(path) -> list[dict]:
+    """The pieces a checkpoint or model file records: one dict per training call that made updates, with
+    `from`/`to` (update range), `code` (`common.code_digest` of the training code), `cpu`, `torch_threads`,
+    `cuda`, `started` (UTC) and `seconds`. Files written before pieces were recorded give []."""
+    return list(load_checkpoint(path, map_location="cpu").get("pieces", []))
 
 
 def load_model(path, map_location: str | torch.device = "cpu") -> FBModel:
@@ -436,6 +464,9 @@ class FBAgent:
         self._online = fb_params
         self._target = [*self.target_forward.parameters(), *self.target_backward.parameters()]
         self._base_lrs = [g["lr"] for opt in (self.fb_opt, self.actor_opt) for g in opt.param_groups]
+        for name in ("_fb_losses", "_actor_loss"):
+            fn = getattr(self, f"{name}_eager")
+            setattr(self, name, torch.compile(fn, dynamic=False) if cfg.compile else fn)
 
     def set_lr(self, step: int) -> None:
         """Learning rates for the update after `step` updates: cosine from lr to lr * lr_decay_to over
@@ -457,30 +488,16 @@ class FBAgent:
 
     def update(self, obs: Tensor, action: Tensor, next_obs: Tensor, generator: torch.Generator) -> Tensor:
         """One training step on a batch; returns the detached losses [fb_loss, ortho_loss, actor_loss]."""
-        cfg, F, B, pi = self.cfg, self.model.forward_map, self.model.backward_map, self.model.actor
+        cfg, F, pi = self.cfg, self.model.forward_map, self.model.actor
         n, act_dim = action.shape
+        # every random draw of the step, in one fixed order (z, then the two smoothing noises)
+        with torch.no_grad(), self._autocast():
+            z = sample_train_z(self.model.backward_map, obs, cfg.z_mix_ratio, generator)  # [n, d]
+        noise = cfg.policy_noise * torch.randn(n, act_dim, generator=generator, device=generator.device)  # [n, a]
+        noise_pi = cfg.policy_noise * torch.randn(n, act_dim, generator=generator, device=generator.device)  # [n, a]
 
-        # z sampling and targets (no gradients). Each network call gets its own autocast region so that
-        # autocast's weight cache never serves weights from before an optimiser step.
-        with torch.no_grad():
-            with self._autocast():
-                z = sample_train_z(B, obs, cfg.z_mix_ratio, generator)  # [n, d]
-                next_mean = pi(next_obs, z)  # [n, a]
-            noise = cfg.policy_noise * torch.randn(n, act_dim, generator=generator, device=generator.device)
-            next_action = smooth_action(next_mean, noise, cfg.noise_clip)  # [n, a]
-            with self._autocast():
-                target_F = self.target_forward(next_obs, next_action, z)  # [2, n, d]
-                target_B = self.target_backward(next_obs)  # [n, d]
-            target_Ms = target_F @ target_B.T  # [2, n, n]
-            target_M = target_Ms.amin(dim=0) if cfg.target_heads == "min" else target_Ms.mean(dim=0)  # [n, n]
-
-        # FB update: measure loss + orthonormality, one Adam step on F and B. B(s') is computed once.
-        with self._autocast():
-            F_out = F(obs, action, z)  # [2, n, d]
-            B_next = B(next_obs)  # [n, d]
-        M = F_out @ B_next.T  # [2, n, n]
-        fb = fb_measure_loss(M, target_M, cfg.discount)
-        ortho = ortho_loss(B_next)
+        # FB update: measure loss + orthonormality, one Adam step on F and B.
+        fb, ortho = self._fb_losses(obs, action, next_obs, z, noise)
         self.fb_opt.zero_grad(set_to_none=True)
         (fb + cfg.ortho_coef * ortho).backward()
         if cfg.grad_clamp is not None:
@@ -488,13 +505,9 @@ class FBAgent:
         self.fb_opt.step()
 
         # Actor update with the just-updated F, frozen: gradients only flow through the action.
-        noise = cfg.policy_noise * torch.randn(n, act_dim, generator=generator, device=generator.device)
         F.requires_grad_(False)
         try:
-            with self._autocast():
-                mean = pi(obs, z)  # [n, a]
-                F_pi = F(obs, smooth_action(mean, noise, cfg.noise_clip), z)  # [2, n, d]
-            loss_pi = actor_loss(F_pi, z)
+            loss_pi = self._actor_loss(obs, z, noise_pi)
             self.actor_opt.zero_grad(set_to_none=True)
             loss_pi.backward()
             if cfg.grad_clamp is not None:
@@ -507,6 +520,36 @@ class FBAgent:
         with torch.no_grad():
             torch._foreach_lerp_(self._target, self._online, cfg.tau)
         return torch.stack([fb.detach(), ortho.detach(), loss_pi.detach()])
+
+    # The two graph-building computations of an update: tensors in, tensors out (`compile` compiles each).
+    # Each network call gets its own autocast region so that autocast's weight cache never serves weights
+    # from before an optimiser step.
+
+    def _fb_losses_eager(self, obs: Tensor, action: Tensor, next_obs: Tensor, z: Tensor,
+                         noise: Tensor) -> tuple[Tensor, Tensor]:
+        """(measure loss, orthonormality loss) of a batch; the TD target has no gradient."""
+        cfg, F, B, pi = self.cfg, self.model.forward_map, self.model.backward_map, self.model.actor
+        with torch.no_grad():
+            with self._autocast():
+                next_mean = pi(next_obs, z)  # [n, a]
+            next_action = smooth_action(next_mean, noise, cfg.noise_clip)  # [n, a]
+            with self._autocast():
+                target_F = self.target_forward(next_obs, next_action, z)  # [2, n, d]
+                target_B = self.target_backward(next_obs)  # [n, d]
+            target_Ms = target_F @ target_B.T  # [2, n, n]
+            target_M = target_Ms.amin(dim=0) if cfg.target_heads == "min" else target_Ms.mean(dim=0)  # [n, n]
+        with self._autocast():
+            F_out = F(obs, action, z)  # [2, n, d]
+            B_next = B(next_obs)  # [n, d], computed once for both losses
+        M = F_out @ B_next.T  # [2, n, n]
+        return fb_measure_loss(M, target_M, cfg.discount), ortho_loss(B_next)
+
+    def _actor_loss_eager(self, obs: Tensor, z: Tensor, noise: Tensor) -> Tensor:
+        """The actor's loss through the (frozen) forward map at its smoothed action."""
+        with self._autocast():
+            mean = self.model.actor(obs, z)  # [n, a]
+            F_pi = self.model.forward_map(obs, smooth_action(mean, noise, self.cfg.noise_clip), z)  # [2, n, d]
+        return actor_loss(F_pi, z)
 
     def state_dict(self) -> dict:
         return {"model": self.model.state_dict(), "target_forward": self.target_forward.state_dict(),
@@ -629,11 +672,27 @@ def train(cfg: FBConfig, data: dict[str, np.ndarray], out_dir, *, eval_fn: Calla
         check_not_longer(ckpt_path, step, cfg.num_steps)
         loss_sum.copy_(state["loss_sum"])
         loss_count = state["loss_count"]
+        pieces = [dict(p) for p in state.get("pieces", [])]
+    else:
+        pieces = []
+    code = common.code_digest(TRAINING_CODE)
+    if pieces and pieces[-1].get("code") != code and step < cfg.num_steps:
+        warnings.warn(f"{ckpt_path}: continuing at update {step} a run whose updates up to there were made by "
+                      f"other training code (digest {pieces[-1].get('code')}, now {code}); the model file lists "
+                      "every piece (fb.train_pieces)", stacklevel=2)
+    piece = {"from": step, "to": step, "code": code, **common.machine_info(),
+             "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "seconds": 0.0}
+    t_start = time.perf_counter()
+
+    def all_pieces() -> list[dict]:
+        return pieces + [piece] if piece["to"] > piece["from"] else list(pieces)
 
     def checkpoint() -> None:
+        piece.update(to=step, seconds=round(time.perf_counter() - t_start, 1))
         save_checkpoint(ckpt_path, {"format": CHECKPOINT_FORMAT, "config": to_dict(cfg), "data": fingerprint,
                                     "step": step, "agent": agent.state_dict(), "generator": gen.get_state(),
-                                    "curve": curve, "loss_sum": loss_sum.cpu(), "loss_count": loss_count})
+                                    "curve": curve, "loss_sum": loss_sum.cpu(), "loss_count": loss_count,
+                                    "pieces": all_pieces()})
 
     # Non-finite losses are tracked on the device (first bad step per loss) and checked at log time.
     bad_step = torch.full((len(LOSS_NAMES),), -1, dtype=torch.long, device=device)
@@ -678,6 +737,9 @@ def train(cfg: FBConfig, data: dict[str, np.ndarray], out_dir, *, eval_fn: Calla
             if row:
                 curve.append({"step": step, **row})
                 write_curve(out_dir / "curve.csv", curve)
+            if cfg.snapshot_every and step % cfg.snapshot_every == 0:
+                piece.update(to=step, seconds=round(time.perf_counter() - t_start, 1))
+                save_model(model, out_dir / f"model_{step}.pt", all_pieces())
             if (cfg.checkpoint_every and step % cfg.checkpoint_every == 0) or step == end:
                 check_finite()
                 checkpoint()
@@ -687,5 +749,5 @@ def train(cfg: FBConfig, data: dict[str, np.ndarray], out_dir, *, eval_fn: Calla
     if step >= cfg.num_steps:
         if not (out_dir / "curve.csv").exists():
             write_curve(out_dir / "curve.csv", curve)
-        save_model(model, out_dir / "model.pt")
+        save_model(model, out_dir / "model.pt", all_pieces())
     return model

@@ -83,25 +83,3 @@ def shortest_path(context: str | envs.Context, task: str, gain: float = 30.0, ce
         return _steer(way[iy, ix], pos, gain)
 
     return policy
-
-
-def calibration_table(contexts: dict[str, envs.Context], episodes: int = 20, seed: int = 0,
-                      margin: float = envs.DEFAULT_DENSE_MARGIN) -> list[dict]:
-    """Mean return of the planner and the straight-line controller for every (context, task) and reward.
-
-    Each controller is rolled out once per (context, task); the returns under every reward are computed
-    from the recorded (next state, action) pairs, which is exact because rewards are functions of them.
-    """
-    from cfb_lib import evaluation
-
-    rows = []
-    for name, ctx in contexts.items():
-        for task in envs.TASKS:
-            row = {"context": name, "task": task, "context_task": ctx.task == task}
-            for ctrl, policy in (("planner", shortest_path(ctx, task)), ("straight", straight_line(task))):
-                out = evaluation.rollout(policy, ctx, task, episodes, seed, margin=margin, record=True)
-                for kind in envs.REWARDS:
-                    r = envs.reward(task, out["obs"][:, 1:], out["actions"], kind, margin).sum(1)
-                    row[f"{ctrl}_{kind}"] = float(r.mean())
-            rows.append(row)
-    return rows

@@ -38,7 +38,7 @@ import pandas as pd
 
 from cfb_lib import common, config, data as data_lib, envs, plots
 from cfb_lib.evaluation import EnvConfig
-from cfb_lib.planner import calibration_table
+from cfb_lib.evaluation import calibration_table
 
 P = config.fill(runtime=runtime, contexts=contexts, env=env, data=data)
 common.setup_torch(config.from_dict(common.RuntimeConfig, P["runtime"], "runtime"))
@@ -211,7 +211,7 @@ metrics = {
     # wall time of this run's collections (two at a time with data.workers: 2); ~0 when all came from the cache
     "collection_wall_seconds_this_run": round(float(collection_wall), 1),
     "collections_from_cache": sum(bool(d.timing.get("from_cache")) for d in collected),
-    "machine": {**data_lib.machine_info(), "workers": CFG.workers},  # of this process
+    "machine": {**common.machine_info(), "workers": CFG.workers},  # of this process
     "collection_timing": {k: v.timing for k, v in datasets.items()},  # seconds, CPU, threads of each collection
     "coverage": {k: {m: round(float(x), 4) for m, x in row.items()} for k, row in cov.items()},
     "dense_coverage": {k: round(float(v), 4) for k, v in dense.items()},

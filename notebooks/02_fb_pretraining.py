@@ -81,10 +81,12 @@ run_dir = fb_lib.stage_run_dir(CFG, TRAIN.arrays())
 t0 = time.perf_counter()
 model = fb_lib.train(CFG, TRAIN.arrays(), run_dir, eval_fn=eval_fn, progress=progress)
 train_seconds = time.perf_counter() - t0
-fb_lib.save_model(model, f"data/models/fb/seed{seed}.pt")
+PIECES = fb_lib.train_pieces(run_dir / "checkpoint.pt")  # how the updates were made: range, code, machine
+fb_lib.save_model(model, f"data/models/fb/seed{seed}.pt", PIECES)
 curve = pd.read_csv(f"{run_dir}/curve.csv")
 common.atomic_write_text(f"metrics/fb_seed{seed}_curve.csv", curve.to_csv(index=False))
 print(f"trained {CFG.num_steps:,} updates in {train_seconds / 60:.1f} min (this call; resumed runs count the rest)")
+pd.DataFrame(PIECES)
 
 # %%
 loss_cols = [c for c in curve.columns if c.endswith("_loss")]
@@ -163,6 +165,7 @@ for name, rets in (("FB", reward_returns), ("FB_goal", goal_returns), ("random",
         records += ev.return_records(name, "train", task, seed, r)
 common.write_json(f"metrics/fb_seed{seed}.json", {
     "seed": seed, "num_steps": CFG.num_steps, "train_seconds_this_call": round(train_seconds, 1),
+    "pieces": PIECES, "train_seconds": round(sum(p["seconds"] for p in PIECES), 1),
     "device": str(device), "iqm": table.drop(columns=["value-map ρ", "ascent share"]).round(2).to_dict(),
     "value_map_corr": {t: round(v, 4) for t, v in value_corr.items()},
     "value_map_ascent": {t: round(v, 4) for t, v in value_ascent.items()}, "returns": records})

@@ -70,7 +70,7 @@ def policy(seed, task, classifier=None, labels=None):
 # %%
 records = []
 for s in SEEDS:
-    for task in config.parse_train_tasks(P["train_tasks"]):  # train context: Δr = 0, CFB = FB
+    for task in envs.parse_train_tasks(P["train_tasks"]):  # train context: Δr = 0, CFB = FB
         r = ev.evaluate(policy(s, task), "train", task, EVAL.rollouts, EVAL.eval_seed, ENV.reward, ENV.dense_margin)
         records += ev.return_records("FB", "train", task, s, r) + ev.return_records("CFB", "train", task, s, r)
     for ctx in TEST:

@@ -42,7 +42,7 @@ ENV = config.from_dict(ev.EnvConfig, P["env"], "env")
 EVAL = config.from_dict(ev.EvalConfig, P["evaluation"], "evaluation")
 CFG = config.from_dict(td7_lib.TD7Config, {**P["td7"], "seed": seed}, "td7")
 CONTEXTS = envs.load_contexts({"contexts": P["contexts"]})
-RUNS = td7_lib.stage_runs(CONTEXTS, config.parse_train_tasks(P["train_tasks"]))
+RUNS = td7_lib.stage_runs(CONTEXTS, envs.parse_train_tasks(P["train_tasks"]))
 pd.DataFrame(RUNS, columns=["context", "task"])
 
 # %% [markdown]

@@ -35,7 +35,7 @@ ENV = config.from_dict(ev.EnvConfig, P["env"], "env")
 EVAL = config.from_dict(ev.EvalConfig, P["evaluation"], "evaluation")
 CONTEXTS = envs.load_contexts({"contexts": P["contexts"]})
 SEEDS = config.parse_seeds(P["seeds"])  # distinct seeds: a repeat would count one run twice
-ROWS = [("train", t) for t in config.parse_train_tasks(P["train_tasks"])]
+ROWS = [("train", t) for t in envs.parse_train_tasks(P["train_tasks"])]
 ROWS += [(c.name, c.task) for c in CONTEXTS.values() if c.name != "train"]
 records = common.read_json("metrics/cfb_returns.json")["returns"]
 for s in SEEDS:

@@ -32,8 +32,6 @@ def test_collect_shapes_episodes_and_transition_consistency(small):
     for e in (0, 1):
         rows = small.episode == e
         np.testing.assert_array_equal(small.observation[rows][1:], small.next_observation[rows][:-1])
-    # the physics state is the state at `observation`
-    np.testing.assert_allclose(small.physics.astype(np.float32), small.observation, atol=1e-6)
     assert np.abs(small.action).max() <= 1.0
     assert small.timing["seconds"] > 0 and "cpu" in small.timing
 
@@ -87,9 +85,9 @@ def test_corrupt_and_mismatched_files_fail_naming_the_file(tmp_path, small):
     with pytest.raises(data.DatasetError, match="shape.npz: action has shape"):
         data.load_dataset(tmp_path / "shape.npz")
     arrays = small.arrays()
-    del arrays["physics"]
+    del arrays["step"]
     np.savez(tmp_path / "keys.npz", **arrays)
-    with pytest.raises(data.DatasetError, match="missing key.*physics"):
+    with pytest.raises(data.DatasetError, match="missing key.*step"):
         data.load_dataset(tmp_path / "keys.npz")
     arrays = small.arrays()
     arrays["observation"] = arrays["observation"].copy()
@@ -100,6 +98,26 @@ def test_corrupt_and_mismatched_files_fail_naming_the_file(tmp_path, small):
     with pytest.raises(data.DatasetError, match="not found"):
         data.load_dataset(tmp_path / "absent.npz")
     assert zipfile.is_zipfile(good)
+
+
+def test_file_stores_next_observation_only_at_episode_ends_and_rebuilds_it_exactly(tmp_path, small):
+    p = data.save_dataset(tmp_path / "d.npz", small)
+    with np.load(p, allow_pickle=False) as f:
+        assert "next_observation" not in f.files and "physics" not in f.files
+        assert str(f["format"]) == data.FILE_FORMAT
+        # two whole episodes stored in order: only their last rows keep a next_observation of their own
+        np.testing.assert_array_equal(f["tail_index"], [999, 1999])
+    # a shuffled sub-sample has (almost) no row followed by its successor: every row is a tail, still exact
+    sub = small.subset(np.random.default_rng(0).permutation(len(small))[:300])
+    back = data.load_dataset(data.save_dataset(tmp_path / "s.npz", sub))
+    np.testing.assert_array_equal(back.next_observation, sub.next_observation)
+    # a tail index outside the rows is a clear error, not a silent wrong array
+    with np.load(p, allow_pickle=False) as f:
+        arrays = {k: f[k] for k in f.files}
+    arrays["tail_index"] = arrays["tail_index"] + 5
+    np.savez(tmp_path / "bad.npz", **arrays)
+    with pytest.raises(data.DatasetError, match="bad.npz: tail_index"):
+        data.load_dataset(tmp_path / "bad.npz")
 
 
 def test_exorl_loader_on_synthetic_folder(tmp_path):

@@ -19,7 +19,28 @@ def closure(path: Path) -> set[str]:
 
 def test_closure_follows_function_level_imports():
     assert {"rnd", "envs", "common", "__init__"} <= closure(LIB / "data.py")
-    assert "evaluation" in closure(LIB / "planner.py")  # imported inside a function
+    assert "common" in closure(LIB / "config.py")  # imported inside a function
+
+
+def test_cfb_lib_has_no_import_cycle():
+    """Every module's imports (function-level ones included) form a graph without cycles, so each module
+    can be read and tested on top of the ones below it."""
+    graph = {p.stem: common.imported_modules(p.read_text()) - {"__init__", p.stem} for p in LIB.glob("*.py")
+             if p.stem != "__init__"}
+    state: dict[str, str] = {}
+
+    def visit(m: str, path: list[str]) -> None:
+        if state.get(m) == "open":
+            cycle = path[path.index(m):] + [m]
+            raise AssertionError(f"import cycle: {' -> '.join(cycle)}")
+        if state.get(m) != "done":
+            state[m] = "open"
+            for n in sorted(graph[m]):
+                visit(n, path + [m])
+            state[m] = "done"
+
+    for m in sorted(graph):
+        visit(m, [])
 
 
 def test_every_stage_lists_the_modules_its_notebook_uses():

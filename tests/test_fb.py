@@ -284,6 +284,37 @@ def test_resume_is_exact(tmp_path):
         fb.train(tiny_cfg(log_every=3, lr=2e-3), data, tmp_path / "b", progress=False)
 
 
+def test_every_training_piece_is_recorded_and_a_code_change_is_announced(tmp_path, monkeypatch):
+    """A run continued in three calls records three pieces: contiguous update ranges, the code digest and the
+    machine; continuing under other training code warns (never silent) and the model file lists it."""
+    data = toy_data()
+    fb.train(tiny_cfg(num_steps=10), data, tmp_path / "r", progress=False)
+    fb.train(tiny_cfg(num_steps=20), data, tmp_path / "r", progress=False)
+    monkeypatch.setattr(fb.common, "code_digest", lambda entries: "other-code")
+    with pytest.warns(UserWarning, match="update 20 .* other training code"):
+        fb.train(tiny_cfg(num_steps=30), data, tmp_path / "r", progress=False)
+    pieces = fb.train_pieces(tmp_path / "r" / "checkpoint.pt")
+    assert [(p["from"], p["to"]) for p in pieces] == [(0, 10), (10, 20), (20, 30)]
+    assert pieces[0]["code"] == pieces[1]["code"] != pieces[2]["code"] == "other-code"
+    assert all(p["cpu"] and p["torch_threads"] == 1 and p["seconds"] >= 0 and p["started"] for p in pieces)
+    kept = fb.train_pieces(tmp_path / "r" / "model.pt")  # the model file: the same pieces, no wall times
+    assert [(p["from"], p["to"], p["code"]) for p in kept] == [(p["from"], p["to"], p["code"]) for p in pieces]
+    assert set(kept[0]) == set(fb.PIECE_KEYS)
+    # a finished run called again adds no piece; snapshots keep the model along the way
+    fb.train(tiny_cfg(num_steps=30), data, tmp_path / "r", progress=False)
+    assert len(fb.train_pieces(tmp_path / "r" / "checkpoint.pt")) == 3
+
+
+def test_snapshots_are_the_model_at_their_update(tmp_path):
+    data = toy_data()
+    fb.train(tiny_cfg(num_steps=20, snapshot_every=10), data, tmp_path / "s", progress=False)
+    short = fb.train(tiny_cfg(num_steps=10), data, tmp_path / "t", progress=False)
+    snap = fb.load_model(tmp_path / "s" / "model_10.pt")
+    assert sorted(p.name for p in (tmp_path / "s").glob("model_*.pt")) == ["model_10.pt", "model_20.pt"]
+    for (k, x), (_, y) in zip(short.state_dict().items(), snap.state_dict().items()):
+        assert torch.equal(x, y), k
+
+
 def test_raising_num_steps_continues_a_finished_run(tmp_path):
     data = toy_data()
     straight = fb.train(tiny_cfg(num_steps=30), data, tmp_path / "a", progress=False)
@@ -345,8 +376,15 @@ def test_identical_runs_write_byte_identical_files(tmp_path):
     cfg = tiny_cfg(num_steps=20)
     fb.train(cfg, toy_data(), tmp_path / "a", progress=False)
     fb.train(cfg, toy_data(), tmp_path / "b", progress=False)
-    for name in ("checkpoint.pt", "model.pt"):
-        assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes(), name
+    assert (tmp_path / "a" / "model.pt").read_bytes() == (tmp_path / "b" / "model.pt").read_bytes()
+    # the checkpoints differ only in the pieces' wall-clock records
+    sa, sb = _agent_state(tmp_path / "a"), _agent_state(tmp_path / "b")
+    for s in (sa, sb):
+        for p in s["pieces"]:
+            p.pop("started"), p.pop("seconds")
+    assert sa.keys() == sb.keys() and sa["pieces"] == sb["pieces"]
+    for key in ("agent", "curve", "step", "config", "data", "loss_count"):
+        assert repr(sa[key]) == repr(sb[key]), key
     model = fb.load_model(tmp_path / "a" / "model.pt")
     fb.save_model(model, tmp_path / "seed0.pt")
     fb.save_model(model, tmp_path / "copy" / "other_name.pt")
@@ -506,3 +544,23 @@ def test_model_files_without_the_standardisation_buffers_still_load(tmp_path):
                                           "state_dict": state})
     loaded = fb.load_model(tmp_path / "old.pt")
     assert torch.equal(loaded.obs_loc, torch.zeros(4)) and torch.equal(loaded.obs_scale, torch.ones(4))
+
+
+def test_compiled_update_matches_eager_and_shares_the_run(tmp_path):
+    """`compile: true` (torch.compile of the update's two loss computations) draws the same random numbers and
+    gives the eager update's losses and networks up to float rounding over 12 updates; it shares the eager
+    run's folder, and a compiled run resumes an eager checkpoint."""
+    data = toy_data()
+    eager, comp = fb.FBAgent(tiny_cfg(), "cpu"), fb.FBAgent(tiny_cfg(compile=True), "cpu")
+    gens = [torch.Generator().manual_seed(0) for _ in range(2)]
+    obs, act, nxt = (torch.as_tensor(data[k][:16]) for k in fb.DATA_KEYS)
+    for _ in range(12):
+        torch.testing.assert_close(comp.update(obs, act, nxt, gens[1]), eager.update(obs, act, nxt, gens[0]),
+                                   rtol=1e-4, atol=1e-5)
+    assert torch.equal(gens[0].get_state(), gens[1].get_state())
+    for (k, x), (_, y) in zip(eager.model.state_dict().items(), comp.model.state_dict().items()):
+        torch.testing.assert_close(y, x, rtol=1e-4, atol=1e-5, msg=k)
+    assert fb.stage_run_dir(tiny_cfg(), data) == fb.stage_run_dir(tiny_cfg(compile=True), data)
+    fb.train(tiny_cfg(num_steps=10), data, tmp_path, progress=False)
+    fb.train(tiny_cfg(num_steps=20, compile=True), data, tmp_path, progress=False)
+    assert [(p["from"], p["to"]) for p in fb.train_pieces(tmp_path / "checkpoint.pt")] == [(0, 10), (10, 20)]
