@@ -97,7 +97,7 @@ def main(argv: list[str] | None = None) -> None:
                 best = max(rec["true"], key=lambda p: ev.iqm(rec["true"][p]))
                 row = {"seed": seed, "update": update, "context": name, "FB": ev.iqm(rec["FB"]),
                        "CFB": ev.iqm(rec["CFB"]) if "CFB" in rec else np.nan,
-                       **{f"true_{p}": ev.iqm(v) for p, v in rec["true"].items()},
+                       **{f"true_{p}": ev.iqm(v) for p, v in sorted(rec["true"].items(), key=lambda kv: float(kv[0]))},
                        "best_penalty": float(best), "ceiling": ev.iqm(rec["true"][best])}
                 rows.append(row)
                 print({k: (round(v, 1) if isinstance(v, float) else v) for k, v in row.items()}, flush=True)
@@ -123,14 +123,16 @@ def plot(table: pd.DataFrame, contexts: list[str]) -> None:
         for col, colour, label in (("ceiling", "#27ae60", "CFB, true Δr (best penalty)"),
                                    ("CFB", "#c0392b", "CFB (classifiers)"), ("FB", "#2c3e50", "FB")):
             g = sub.groupby("update")[col]
-            x = np.array(sorted(sub.update.unique()))
+            x = np.array(sorted(sub["update"].unique()))
             m = g.mean().reindex(x).to_numpy()
             lo, hi = g.min().reindex(x).to_numpy(), g.max().reindex(x).to_numpy()
             ax.plot(x / 1e3, m, "o-", color=colour, label=label, ms=4)
             if sub.seed.nunique() > 1:
                 ax.fill_between(x / 1e3, lo, hi, color=colour, alpha=0.15)
+        seeds = sorted(sub.seed.unique())
         ax.set(xlabel="FB updates (thousands)", ylabel="return (IQM of 10 rollouts)", ylim=(0, 1000),
-               title=f"{name} (seeds {', '.join(map(str, sorted(sub.seed.unique())))})")
+               xlim=(0, 1.1 * sub["update"].max() / 1e3),
+               title=f"{name} (seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, seeds))})")
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=8, loc="upper left")
     fig.tight_layout()

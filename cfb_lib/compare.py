@@ -26,7 +26,7 @@ import pandas as pd
 
 TABLE = "results/table1.csv"
 KEY = ["context", "task", "method"]
-TIMING_KEYS = ("seconds", "timing", "machine", "ms_per_update")
+TIMING_KEYS = ("seconds", "timing", "machine", "ms_per_update", "started")
 """metrics keys that hold wall times or the machine: they differ between any two runs"""
 MAX_LIST = 8
 """numeric lists up to this length are compared element-wise; longer ones (per-episode returns) are skipped"""

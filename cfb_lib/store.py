@@ -181,7 +181,8 @@ def main(argv: list[str] | None = None) -> None:
         if problems:
             sys.exit(1)
         if a.cmd == "verify":
-            print("every output dvc.lock names is in the store" + (f" but the {len(notes)} listed above" if notes else ""))
+            but = f" but the {len(notes)} listed above" if notes else ""
+            print(f"every output dvc.lock names is in the store{but}")
 
 
 if __name__ == "__main__":

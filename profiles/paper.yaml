@@ -29,6 +29,7 @@ fb:                      # Table 3 (batch 512, d = 100 and gamma = 0.99 for the 
   log_every: 1000
   eval_every: 20000
   checkpoint_every: 20000
+  snapshot_every: 200000
 classifiers: {num_steps: 10000}
 cfb: {ablation_steps: 10000}
 td7:                     # Table 4

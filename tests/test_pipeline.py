@@ -74,10 +74,12 @@ def test_profiles_only_override_existing_keys(tmp_path):
 
 
 def snapshot(root: Path) -> dict[str, int]:
-    """Modification times of the pipeline outputs (metrics, figures, reports, dvc.lock, params.yaml)."""
+    """Modification times of the pipeline outputs (metrics, figures, reports, dvc.lock, params.yaml); hidden
+    files (the temporary notebooks of a stage running in the checkout meanwhile) do not count."""
     paths = [root / "dvc.lock", root / "params.yaml"]
     for sub in ("metrics", "figures", "reports", "results"):
-        paths += sorted((root / sub).glob("*")) if (root / sub).exists() else []
+        if (root / sub).exists():
+            paths += sorted(p for p in (root / sub).glob("*") if not p.name.startswith("."))
     return {str(p.relative_to(root)): p.stat().st_mtime_ns for p in paths if p.exists()}
 
 
@@ -137,7 +139,8 @@ def test_executed_notebooks_carry_no_machine_paths(tmp_path):
     assert str(tmp_path) not in text and ".venv/lib/x.py" in text
     assert json.loads(text)["metadata"]["papermill"]["input_path"] == "notebooks/01_data.py"
     for committed in (ROOT / "reports").glob("*.ipynb"):
-        assert str(ROOT) not in committed.read_text(), committed
+        if not committed.name.startswith("."):  # not the temporary copy of a stage running meanwhile
+            assert str(ROOT) not in committed.read_text(), committed
 
 
 @pytest.mark.slow

@@ -385,7 +385,7 @@ def test_the_paper_profile_keeps_the_papers_fb_and_td7_settings():
     merged = config.merge(params(), config.load_yaml(ROOT / "profiles/paper.yaml"))
     fb_cfg = config.from_dict(FBConfig, merged["fb"], "fb")
     td7_cfg = config.from_dict(TD7Config, merged["td7"], "td7")
-    skip = {"log_every", "eval_every", "checkpoint_every", "device", "num_steps", "inference_labels"}
+    skip = {"log_every", "eval_every", "checkpoint_every", "snapshot_every", "device", "num_steps", "inference_labels"}
     for cfg, ref in ((fb_cfg, FBConfig()), (td7_cfg, TD7Config())):
         for f in dataclasses.fields(ref):
             if f.name not in skip:

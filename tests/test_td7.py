@@ -553,7 +553,7 @@ def test_labelled_arrays_use_the_task_reward():
     n = 50
     obs = rng.uniform(-0.29, 0.29, (n, 4)).astype(np.float32)
     act = rng.uniform(-1, 1, (n, 2)).astype(np.float32)
-    ds = data_lib.Dataset(observation=obs, action=act, next_observation=obs, physics=obs.astype(np.float64),
+    ds = data_lib.Dataset(observation=obs, action=act, next_observation=obs,
                           episode=np.zeros(n, np.int32), step=np.arange(n, dtype=np.int32))
     env = ev.EnvConfig()
     out = td7.labelled_arrays(ds, "reach_top_left", env)
