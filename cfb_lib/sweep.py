@@ -118,7 +118,7 @@ def out_of_date(root: str | os.PathLike, name: str) -> bool:
 
     with Repo(str(root)) as repo:
         with repo.lock:
-            (stage,) = [s for s in repo.index.stages if s.name == name]
+            (stage,) = [s for s in repo.index.stages if getattr(s, "name", None) == name]  # .dvc files have no name
             return bool(stage.changed())
 
 
