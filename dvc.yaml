@@ -26,6 +26,43 @@ stages:
     outs:
       - reports/params_check.txt:
           cache: false
+  collect:
+    # one stage per context of params.yaml: a context added there is collected alone
+    foreach: ${contexts}
+    do:
+      cmd: sh tools/python -m cfb_lib.collect ${key} --no-progress
+      deps:
+        - reports/params_check.txt
+        - cfb_lib/__init__.py
+        - cfb_lib/collect.py
+        - cfb_lib/common.py
+        - cfb_lib/config.py
+        - cfb_lib/data.py
+        - cfb_lib/envs.py
+        - cfb_lib/rnd.py
+        - data/exorl
+      params:
+        - runtime
+        - contexts.${key}
+        - data.train_steps
+        - data.test_steps
+        - data.n_envs
+        - data.stagger
+        - data.test_starts
+        - data.seed
+        - data.agent
+        - data.rnd
+        - data.inference_size
+        - data.coverage_cell
+        - data.random_baseline_steps
+        - data.exorl_dir
+        - data.device
+      outs:
+        - data/datasets/${key}.npz
+        - data/datasets/${key}_inference.npz
+      metrics:
+        - metrics/collect/${key}.json:
+            cache: false
   data:
     cmd: sh tools/python -m cfb_lib.run_notebook notebooks/01_data.py reports/01_data.ipynb --sections runtime contexts env data
     deps:
@@ -40,14 +77,14 @@ stages:
       - cfb_lib/planner.py
       - cfb_lib/plots.py
       - cfb_lib/rnd.py
-      - data/exorl
+      - data/datasets
+      - metrics/collect
     params:
       - runtime
       - contexts
       - env
       - data
     outs:
-      - data/datasets
       - reports/01_data.ipynb:
           cache: false
       - figures/fig2_contexts.png:
@@ -218,7 +255,8 @@ stages:
         - td7
         - train_tasks
       outs:
-        - data/models/td7/seed${item}
+        - data/models/td7/seed${item}:
+            persist: true  # finished oracles whose settings, data and code match are reused (adding a context)
         - reports/05_td7_seed${item}.ipynb:
             cache: false
         - figures/td7_curves_seed${item}.png:

@@ -52,7 +52,7 @@ def check_params(params: dict, root: str | os.PathLike = ".") -> None:
         given = os.path.normpath(Path(root, data_cfg.exorl_dir).absolute())
         if os.path.commonpath([allowed, given]) != allowed:
             raise ConfigError(f"data.exorl_dir: {data_cfg.exorl_dir!r} is not inside {EXORL_DIR}/; copy the ExORL "
-                              f"buffer there (that folder is a DVC dependency of the data stage, so changing its "
+                              f"buffer there (that folder is a DVC dependency of the collect stages, so changing its "
                               f"files re-runs the stage)")
     parse_seeds(params["seeds"])
     parse_train_tasks(params["train_tasks"])

@@ -117,7 +117,8 @@ class Dataset:
 
 
 def code_version() -> str:
-    """cfb_lib version plus the git commit when available."""
+    """cfb_lib version plus the git commit when available: recorded beside a dataset (metrics/collect), not in
+    its file, so that the same collection at another commit is the same file (and DVC re-runs nothing)."""
     try:
         sha = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
                              cwd=Path(__file__).parent, timeout=5).stdout.strip()
@@ -236,7 +237,7 @@ def load_exorl(folder: str | os.PathLike, max_episodes: int | None = None) -> Da
     arrays = {k: np.concatenate(v) for k, v in parts.items()}
     _validate(arrays, str(folder))
     meta = {"context": "train", "agent": "exorl_rnd", "source": folder.name, "episodes": len(files),
-            "steps": len(arrays["observation"]), "code_version": code_version()}
+            "steps": len(arrays["observation"])}
     return Dataset(**arrays, meta=meta)
 
 
@@ -395,11 +396,11 @@ def collect(context: str | envs.Context, steps: int, n_envs: int = 16, seed: int
     bar.close()
     meta = {"context": ctx.name, "obstacles": [dataclasses.asdict(b) for b in ctx.obstacles], "seed": seed,
             "agent": agent, "rnd": dataclasses.asdict(rnd_cfg) if learner else None, "steps": total,
-            "n_envs": n_envs, "stagger": stagger, "updates": updates, "code_version": code_version()}
+            "n_envs": n_envs, "stagger": stagger, "updates": updates}
     if starts != "spawn":  # recorded only when not the default, so spawn-start files keep their bytes
         meta["starts"] = starts
     ds = Dataset(**buf, meta=meta)
-    ds.timing = {"seconds": round(time.perf_counter() - t0, 2), **common.machine_info()}
+    ds.timing = {"seconds": round(time.perf_counter() - t0, 2), "code_version": code_version(), **common.machine_info()}
     return ds
 
 

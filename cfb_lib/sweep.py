@@ -32,7 +32,7 @@ from pathlib import Path
 
 from cfb_lib import common, config
 
-TRAINING_SECTIONS = {"data": "data", "fb": "fb", "classifiers": "classifiers", "td7": "td7"}
+TRAINING_SECTIONS = {"collect": "data", "fb": "fb", "classifiers": "classifiers", "td7": "td7"}
 """stage name -> params.yaml section whose `device` says where the stage trains"""
 
 
@@ -48,6 +48,8 @@ class Item:
     num_gpus: float = 0.0
     after: list[str] = dataclasses.field(default_factory=list)
     """items whose outputs this one depends on"""
+    persist: list[str] = dataclasses.field(default_factory=list)
+    """outputs DVC keeps while the stage runs (`persist: true`): not removed before it runs"""
 
 
 def _under(path: str, folder: str) -> bool:
@@ -85,7 +87,8 @@ def load_items(root: str | os.PathLike = ".") -> dict[str, Item]:
             cmd = st.cmd if isinstance(st.cmd, str) else " && ".join(st.cmd)
             cpus, gpus = _resources(st.name, params)
             items[st.name] = Item(st.name, cmd, [str(d.def_path) for d in st.deps],
-                                        [str(o.def_path) for o in st.outs], cpus, gpus)
+                                  [str(o.def_path) for o in st.outs], cpus, gpus,
+                                  persist=[str(o.def_path) for o in st.outs if o.persist])
     for it in items.values():
         it.after = [o.name for o in items.values() if o is not it
                     and any(_under(d, out) or _under(out, d) for d in it.deps for out in o.outs)]
@@ -123,8 +126,11 @@ def out_of_date(root: str | os.PathLike, name: str) -> bool:
 
 
 def remove_outs(root: Path, item: Item) -> None:
-    """Delete a stage's outputs before it runs, as `dvc repro` does (no stale file survives)."""
+    """Delete a stage's outputs before it runs, as `dvc repro` does (no stale file survives), but for the
+    outputs DVC keeps (`persist`)."""
     for out in item.outs:
+        if out in item.persist:
+            continue
         p = root / out
         if p.is_dir() and not p.is_symlink():
             shutil.rmtree(p)

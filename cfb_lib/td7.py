@@ -686,16 +686,33 @@ def _config_dict(cfg: TD7Config) -> dict[str, Any]:
     return dataclasses.asdict(cfg)
 
 
-def save_agent(agent: TD7Agent, path: str | Path) -> Path:
-    """Save the networks (no optimisers) and the config as a plain dict, atomically."""
-    return save_checkpoint(path, {
+TRAINING_CODE = ("td7",)
+"""modules whose code (with what they import) a trained oracle depends on (`common.code_digest`)"""
+
+
+def save_agent(agent: TD7Agent, path: str | Path, key: str | None = None) -> Path:
+    """Save the networks (no optimisers) and the config as a plain dict, atomically. `key` (the name of
+    the run's checkpoint folder: its settings and data) lets a later stage reuse the file (`agent_key`)."""
+    state = {
         "format": _AGENT_FORMAT,
         "config": _config_dict(agent.cfg),
         "obs_dim": agent.obs_dim,
         "act_dim": agent.act_dim,
         "step": agent.step,
         "nets": {k: getattr(agent, k).state_dict() for k in _NETS},
-    })
+    }
+    if key is not None:
+        state["key"] = key
+    return save_checkpoint(path, state)
+
+
+def agent_key(path: str | Path) -> str | None:
+    """The key `save_agent` recorded in an agent file; None when it has none, is missing or is unreadable."""
+    try:
+        state = load_checkpoint(path)
+    except (OSError, ValueError, RuntimeError):
+        return None
+    return state.get("key") if state.get("format") == _AGENT_FORMAT else None
 
 
 def load_agent(path: str | Path, device: str | torch.device | None = None) -> TD7Agent:

@@ -9,14 +9,15 @@
 # %% [markdown]
 # # 1. The maze, its contexts, and the exploration datasets
 #
-# This notebook is the `data` stage of the pipeline (`dvc repro data`). It
+# This notebook is the `data` stage of the pipeline (`dvc repro data`), the report on the `collect@<context>`
+# stages. It
 #
 # 1. builds the four maze contexts of the paper (Figure 2): the unmodified ExORL point-mass maze (`train`)
 #    and three test contexts whose obstacles change the dynamics;
 # 2. calibrates the reward and the contexts with two scripted controllers (a shortest-path planner and a
 #    straight-line controller that ignores obstacles);
-# 3. collects a reward-free exploration dataset in every context with URLB's RND agent, draws the
-#    dynamics-inference sub-samples and measures state coverage;
+# 3. reads the reward-free exploration dataset of every context (made by the `collect@<context>` stages
+#    with URLB's RND agent, with its dynamics-inference sub-sample) and measures state coverage;
 # 4. draws Figure 3 (state occupancy of every dataset) and writes `metrics/data.json`.
 #
 # All logic lives in `cfb_lib` (`envs`, `planner`, `rnd`, `data`, `plots`); this notebook tells the story.
@@ -30,6 +31,7 @@ data = None
 progress = True  # tqdm progress bars
 
 # %%
+import os
 import time
 
 import matplotlib.pyplot as plt
@@ -46,7 +48,7 @@ CONTEXTS = envs.load_contexts({"contexts": P["contexts"]})
 ENV = config.from_dict(EnvConfig, P["env"], "env")
 CFG = config.from_dict(data_lib.DataConfig, P["data"], "data")
 TEST = [c for c in CONTEXTS.values() if c.name != "train"]
-DATA_DIR, CACHE_DIR = "data/datasets", "data/cache"
+DATA_DIR, METRICS_DIR = "data/datasets", "metrics/collect"
 pd.DataFrame(envs.contexts_table(CONTEXTS.values()))
 
 # %% [markdown]
@@ -112,14 +114,15 @@ if not own["straight loses >= half"].all():
 # %% [markdown]
 # ## Exploration datasets
 #
-# An RND agent (URLB's DDPG + Random Network Distillation, reward-free) explores each context with
-# `data.n_envs` environments stepped side by side. Their episodes start at evenly spread phases
-# (`data.stagger`), so that side-by-side episodes are run by different snapshots of the learning policy
-# rather than being near-copies of one another; as in URLB, an episode enters the replay once it is
-# finished. `data.workers` collections run side by side in separate processes (one torch thread each, so
-# the result does not depend on how many run at once). The train dataset can instead be ExORL's own RND
-# buffer (`data.exorl_dir`), when it is on disk. Finished collections are cached, so an interrupted stage
-# resumes with the contexts still missing.
+# Each context's dataset is made by its own stage, `collect@<context>` (`python -m cfb_lib.collect <context>`),
+# so a context added to params.yaml is collected alone and the others keep their stored files. There an RND
+# agent (URLB's DDPG + Random Network Distillation, reward-free) explores the context with `data.n_envs`
+# environments stepped side by side. Their episodes start at evenly spread phases (`data.stagger`), so that
+# side-by-side episodes are run by different snapshots of the learning policy rather than being near-copies
+# of one another; as in URLB, an episode enters the replay once it is finished. The RND collection and its
+# uniform-random coverage baseline run side by side (`data.workers`, one torch thread each, so the result
+# does not depend on how many run at once). The train dataset can instead be ExORL's own RND buffer
+# (`data.exorl_dir`), when it is on disk. This notebook reads what those stages wrote.
 #
 # Where episodes start (`data.test_starts`): the train context always starts in the spawn square, as
 # ExORL's RND data does. The paper also runs RND from the task's spawn in the test contexts (`spawn`, the
@@ -129,30 +132,18 @@ if not own["straight loses >= half"].all():
 # test data covers the maze (docs/deviations.md, docs/cfb_study.md).
 
 # %%
-jobs = [(ctx, CFG.train_steps if ctx.name == "train" else CFG.test_steps, None) for ctx in CONTEXTS.values()
-        if not (ctx.name == "train" and CFG.exorl_dir)]
-baseline_jobs = [(ctx, steps if CFG.random_baseline_steps < 0 else CFG.random_baseline_steps, "random")
-                 for ctx, steps, _ in jobs if CFG.random_baseline_steps != 0]
-t0 = time.perf_counter()
-collected = data_lib.collect_many(jobs + baseline_jobs, CFG, CACHE_DIR, progress=progress)
-collection_wall = time.perf_counter() - t0
-rnd_sets = {ctx.name: ds for (ctx, _, _), ds in zip(jobs, collected[:len(jobs)])}
-random_sets = {ctx.name: ds for (ctx, _, _), ds in zip(baseline_jobs, collected[len(jobs):])}
-datasets, seconds, inference = {}, {}, {}
+datasets, inference, collected = {}, {}, {}
 for ctx in CONTEXTS.values():
-    if ctx.name == "train" and CFG.exorl_dir:
-        t0 = time.perf_counter()
-        ds = data_lib.load_exorl(CFG.exorl_dir)
-        ds.timing = {"seconds": time.perf_counter() - t0}
-    else:
-        ds = rnd_sets[ctx.name]
-    data_lib.save_dataset(f"{DATA_DIR}/{ctx.name}.npz", ds)
-    datasets[ctx.name] = ds
-    seconds[ctx.name] = ds.timing.get("seconds", float("nan"))
+    for f in (f"{DATA_DIR}/{ctx.name}.npz", f"{METRICS_DIR}/{ctx.name}.json"):
+        if not os.path.exists(f):
+            raise FileNotFoundError(f"{f} is missing: run `dvc repro collect@{ctx.name}` (or `make restore`)")
+    datasets[ctx.name] = data_lib.load_dataset(f"{DATA_DIR}/{ctx.name}.npz")
+    collected[ctx.name] = common.read_json(f"{METRICS_DIR}/{ctx.name}.json")
     if ctx.name != "train":
-        inference[ctx.name] = data_lib.subsample(ds, CFG.inference_size, CFG.seed)
-        data_lib.save_dataset(f"{DATA_DIR}/{ctx.name}_inference.npz", inference[ctx.name])
-pd.DataFrame({"transitions": {k: len(v) for k, v in datasets.items()}, "collection seconds": seconds})
+        inference[ctx.name] = data_lib.load_dataset(f"{DATA_DIR}/{ctx.name}_inference.npz")
+seconds = {k: m["collection_seconds"] for k, m in collected.items()}
+pd.DataFrame({"transitions": {k: len(v) for k, v in datasets.items()}, "collection seconds": seconds,
+              "source": {k: m["source"] for k, m in collected.items()}})
 
 # %% [markdown]
 # ## Coverage and room shares
@@ -167,9 +158,7 @@ pd.DataFrame({"transitions": {k: len(v) for k, v in datasets.items()}, "collecti
 cov, dense, rooms, target_share = {}, {}, {}, {}
 for name, ds in datasets.items():
     ctx = CONTEXTS[name]
-    cov[name] = {"rnd": data_lib.coverage(ds, ctx, CFG.coverage_cell)}
-    if name in random_sets:
-        cov[name]["random"] = data_lib.coverage(random_sets[name], ctx, CFG.coverage_cell)
+    cov[name] = collected[name]["coverage"]  # of the dataset and of the random baseline (collect stage)
     dense[name] = data_lib.dense_coverage(ds, ctx, CFG.coverage_cell)
     rooms[name] = data_lib.room_share(ds)
     if ctx.task:
@@ -208,11 +197,9 @@ metrics = {
     "inference_size": CFG.inference_size,
     "collection_seconds": {k: round(float(v), 1) for k, v in seconds.items()},
     "collection_seconds_total": round(float(sum(seconds.values())), 1),
-    # wall time of this run's collections (two at a time with data.workers: 2); ~0 when all came from the cache
-    "collection_wall_seconds_this_run": round(float(collection_wall), 1),
-    "collections_from_cache": sum(bool(d.timing.get("from_cache")) for d in collected),
-    "machine": {**common.machine_info(), "workers": CFG.workers},  # of this process
-    "collection_timing": {k: v.timing for k, v in datasets.items()},  # seconds, CPU, threads of each collection
+    "collection_timing": {k: m["collection_timing"] for k, m in collected.items()},  # seconds, CPU, threads
+    "calibration_seconds": round(calib_seconds, 1),
+    "machine": common.machine_info(),  # of this process
     "coverage": {k: {m: round(float(x), 4) for m, x in row.items()} for k, row in cov.items()},
     "dense_coverage": {k: round(float(v), 4) for k, v in dense.items()},
     "room_share": {k: {r_: round(float(v), 4) for r_, v in row.items()} for k, row in rooms.items()},

@@ -13,7 +13,9 @@
 # Appendix B.3, Table 4) is trained offline on a context's full exploration dataset labelled with that
 # context's task reward: one oracle per test context (with its task) and one per train-context task of
 # Table 1. It sees test-context data with rewards, which FB and CFB never do, so it is an upper reference.
-# Checkpoints resume after an interruption, as for FB (keyed on the config and the data's content).
+# Checkpoints resume after an interruption, as for FB (keyed on the config and the data's content). A
+# finished oracle whose settings and labelled data are those of its stored model (the model file records
+# its checkpoint folder's name and the digest of the training code) is loaded, not retrained: adding a context trains only the new oracles.
 
 # %% tags=["parameters"]
 runtime = None
@@ -27,6 +29,7 @@ progress = True
 
 # %%
 import time
+from pathlib import Path
 
 import matplotlib.pyplot as plt
 import numpy as np
@@ -52,17 +55,30 @@ pd.DataFrame(RUNS, columns=["context", "task"])
 # everywhere (episodes end by time limit only).
 
 # %%
-records, curves, seconds = [], [], {}
+MODELS = Path(f"data/models/td7/seed{seed}")  # kept between runs of the stage (DVC `persist`)
+MODELS.mkdir(parents=True, exist_ok=True)
+wanted = {f"{c}_{t}.pt" for c, t in RUNS} | {f"{c}_{t}_curve.csv" for c, t in RUNS}
+for stale in sorted(p for p in MODELS.iterdir() if p.name not in wanted):  # a context removed from params.yaml
+    stale.unlink()
+records, curves, seconds, reused = [], [], {}, []
 for ctx_name, task in RUNS:
     arrays = td7_lib.labelled_arrays(data.load_dataset(f"data/datasets/{ctx_name}.npz"), task, ENV)
     eval_fn = td7_lib.curve_eval(CONTEXTS[ctx_name], task, ENV, EVAL)
     # checkpoint folder keyed on the config and the labelled data's content: other data, new folder
     run_dir = td7_lib.stage_run_dir(CFG, ctx_name, task, arrays)
+    model, curve_file = MODELS / f"{ctx_name}_{task}.pt", MODELS / f"{ctx_name}_{task}_curve.csv"
+    key = f"{run_dir.name}/{common.code_digest(td7_lib.TRAINING_CODE)}"  # settings, data and training code
     t0 = time.perf_counter()
-    agent = td7_lib.train(CFG, arrays, run_dir, eval_fn=eval_fn, progress=progress)
-    seconds[f"{ctx_name}/{task}"] = round(time.perf_counter() - t0, 1)
-    td7_lib.save_agent(agent, f"data/models/td7/seed{seed}/{ctx_name}_{task}.pt")
-    curve = pd.read_csv(f"{run_dir}/curve.csv").assign(context=ctx_name, task=task)
+    if td7_lib.agent_key(model) == key and curve_file.exists():
+        # this oracle's settings and data are those of the stored model (e.g. after adding a context)
+        agent = td7_lib.load_agent(model)
+        reused.append(f"{ctx_name}/{task}")
+    else:
+        agent = td7_lib.train(CFG, arrays, run_dir, eval_fn=eval_fn, progress=progress)
+        td7_lib.save_agent(agent, model, key=key)
+        common.atomic_write_text(curve_file, (run_dir / "curve.csv").read_text())
+        seconds[f"{ctx_name}/{task}"] = round(time.perf_counter() - t0, 1)
+    curve = pd.read_csv(curve_file).assign(context=ctx_name, task=task)
     curves.append(curve)
     r = ev.evaluate(td7_lib.make_policy(agent), CONTEXTS[ctx_name], task, EVAL.rollouts, EVAL.eval_seed,
                     ENV.reward, ENV.dense_margin)
@@ -89,7 +105,7 @@ plt.show()
 # %%
 fig, axes = plt.subplots(1, len(RUNS), figsize=(2.6 * len(RUNS), 2.8))
 for ax, (ctx_name, task) in zip(np.atleast_1d(axes), RUNS):
-    agent = td7_lib.load_agent(f"data/models/td7/seed{seed}/{ctx_name}_{task}.pt")
+    agent = td7_lib.load_agent(MODELS / f"{ctx_name}_{task}.pt")
     out = ev.rollout(td7_lib.make_policy(agent), CONTEXTS[ctx_name], task, 5, EVAL.eval_seed, ENV.reward,
                      ENV.dense_margin, record=True)
     plots.draw_maze(ax, CONTEXTS[ctx_name], task, title=f"{plots.context_title(ctx_name)}\n{task}")
@@ -102,4 +118,5 @@ plt.show()
 common.write_json(f"metrics/td7/seed{seed}.json", {"seed": seed, "num_steps": CFG.num_steps, "returns": records})
 # wall times go to a file of their own, outside metrics/td7/ (a dependency of the results stage): an identical
 # re-run of TD7 then leaves the results stage up to date
-common.write_json(f"metrics/td7_seconds_seed{seed}.json", {"seed": seed, "train_seconds_this_call": seconds})
+common.write_json(f"metrics/td7_seconds_seed{seed}.json", {"seed": seed, "train_seconds_this_call": seconds,
+                                                          "reused": reused})

@@ -48,11 +48,12 @@ def test_every_stage_lists_the_modules_its_notebook_uses():
     assert stages, "dvc.yaml has no stages"
     for name, stage in stages.items():
         stage = stage.get("do", stage)
-        if name == "check":  # runs a module, not a notebook
-            entry = "cfb_lib/check.py"
-            assert entry in stage["deps"]
-        else:
-            entry = next(d for d in stage["deps"] if d.startswith("notebooks/"))
+        notebook = [d for d in stage["deps"] if d.startswith("notebooks/")]
+        if notebook:
+            entry = notebook[0]
+        else:  # a stage that runs a module (check, collect): `sh tools/python -m cfb_lib.<module> ...`
+            entry = "cfb_lib/" + stage["cmd"].split("-m cfb_lib.")[1].split()[0] + ".py"
+            assert entry in stage["deps"], (name, entry)
         needed = {f"cfb_lib/{m}.py" for m in closure(ROOT / entry)}
         missing = sorted(needed - set(stage["deps"]))
         assert not missing, f"stage {name!r}: dvc.yaml deps miss {missing} (imported by {entry})"

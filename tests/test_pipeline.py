@@ -1,8 +1,9 @@
 """The notebooks and the DVC pipeline: parameter plumbing, and the whole pipeline at smoke size.
 
-The end-to-end test copies the repository into a temporary folder, switches it to the smoke profile and
-runs `dvc repro` there, so every notebook is executed by papermill while the committed outputs stay as
-they are.
+The end-to-end tests copy the repository into two temporary folders at the smoke profile: the Ray sweep
+runs the whole pipeline in one (every notebook executed by papermill, every item recorded in dvc.lock),
+`dvc repro` runs the items of one seed in the other meanwhile, and their common outputs must be equal;
+the committed outputs stay as they are.
 """
 
 import json
@@ -32,14 +33,14 @@ def stage_command(stage: dict) -> list[str]:
 
 
 def notebook_stages() -> dict[str, dict]:
-    """The stages that execute a notebook (all but `check`)."""
+    """The stages that execute a notebook (all but `check` and `collect`, which run a module)."""
     return {k: v for k, v in stages().items() if "cfb_lib.run_notebook" in stage_command(v)}
 
 
 def test_every_stage_section_is_a_notebook_parameter_and_tracked():
     import jupytext
 
-    assert set(stages()) - set(notebook_stages()) == {"check"}
+    assert set(stages()) - set(notebook_stages()) == {"check", "collect"}
     for name, stage in notebook_stages().items():
         argv = stage_command(stage)
         nb_path = argv[argv.index("cfb_lib.run_notebook") + 1]
@@ -83,24 +84,48 @@ def snapshot(root: Path) -> dict[str, int]:
     return {str(p.relative_to(root)): p.stat().st_mtime_ns for p in paths if p.exists()}
 
 
+SERIAL_STAGES = ("fb@1", "classifiers@1", "td7@1")
+"""what the serial `dvc repro` of the smoke test runs (with the stages they need: check, collect@<context>),
+to compare with the same items of the Ray sweep's run of the whole pipeline"""
+
+
 @pytest.fixture(scope="module")
 def smoke_repo(tmp_path_factory):
-    """A temporary copy of the repository (tracked and untracked-not-ignored files), smoke profile."""
+    """Two temporary copies of the repository (tracked and untracked-not-ignored files), smoke profile: in
+    the first the Ray sweep runs the whole pipeline (both cores), in the second `dvc repro` runs
+    SERIAL_STAGES meanwhile (one stage at a time, one thread), so that the two runs' common items can be
+    compared bit for bit. Yields (full, snapshot before, serial, env of full, env of serial)."""
     before = snapshot(ROOT)
-    dst = tmp_path_factory.mktemp("smoke_repo")
+    full = tmp_path_factory.mktemp("smoke_repo")
     # as a user runs the README's commands: `.venv/bin/dvc repro` in a clone whose .venv `make setup` made,
     # with no activated environment (PATH has no venv; the copy's cfb_lib comes first for the kernels)
-    common.copy_worktree(ROOT, dst, Path(sys.executable).parent.parent)
+    common.copy_worktree(ROOT, full, Path(sys.executable).parent.parent)
     env = {k: v for k, v in os.environ.items() if k not in ("VIRTUAL_ENV", "CFB_PYTHON")}
-    env.update({"PATH": "/usr/bin:/bin", "DVC_NO_ANALYTICS": "1", "MUJOCO_GL": "disable", "PYTHONPATH": str(dst)})
-    subprocess.run([".venv/bin/python", "-m", "cfb_lib.config", "smoke"], cwd=dst, check=True, env=env)
-    # the same start for the Ray sweep (test_ray_sweep_gives_what_serial_dvc_repro_gives): a second copy, before anything has run
-    twin = tmp_path_factory.mktemp("smoke_sweep") / "repo"
-    shutil.copytree(dst, twin, symlinks=True)
-    proc = subprocess.run([".venv/bin/dvc", "repro"], cwd=dst, env=env, capture_output=True, text=True, timeout=1500)
-    if proc.returncode:
-        pytest.fail(f"dvc repro (smoke) failed:\n{proc.stdout[-4000:]}\n{proc.stderr[-4000:]}")
-    return dst, before, twin, {**env, "PYTHONPATH": str(twin)}
+    env.update({"PATH": "/usr/bin:/bin", "DVC_NO_ANALYTICS": "1", "MUJOCO_GL": "disable", "PYTHONPATH": str(full)})
+    subprocess.run([".venv/bin/python", "-m", "cfb_lib.config", "smoke"], cwd=full, check=True, env=env)
+    # the stored training state of the default run (checkpoint folders as .dvc files) is not part of a smoke
+    # run: without its objects in this copy's cache, `dvc status` would list it as missing
+    for tracked in (full / "data/checkpoints").glob("*.dvc"):
+        tracked.unlink()
+    serial = tmp_path_factory.mktemp("smoke_serial") / "repo"
+    shutil.copytree(full, serial, symlinks=True)
+    serial_env = {**env, "PYTHONPATH": str(serial)}
+    serial_log = serial.parent / "repro.log"
+    with open(serial_log, "w") as log:
+        repro = subprocess.Popen([".venv/bin/dvc", "repro", *SERIAL_STAGES], cwd=serial, env=serial_env,
+                                 stdout=log, stderr=subprocess.STDOUT, text=True)
+    try:
+        proc = subprocess.run([".venv/bin/python", "-m", "cfb_lib.sweep"], cwd=full, env=env, capture_output=True,
+                              text=True, timeout=1500)
+        if proc.returncode:
+            pytest.fail(f"the sweep (smoke) failed:\n{proc.stdout[-4000:]}\n{proc.stderr[-4000:]}")
+        (full / "sweep.log").write_text(proc.stdout)
+        assert repro.wait(timeout=900) == 0, serial_log.read_text()[-4000:]
+        yield full, before, serial, env, serial_env
+    finally:
+        if repro.poll() is None:  # a test that failed early leaves no run behind
+            repro.kill()
+            repro.wait()
 
 
 @pytest.mark.slow
@@ -145,24 +170,41 @@ def test_executed_notebooks_carry_no_machine_paths(tmp_path):
 
 @pytest.mark.slow
 def test_ray_sweep_gives_what_serial_dvc_repro_gives(smoke_repo):
-    serial, _, twin, env = smoke_repo
-    seeds = config.load_params(twin / "params.yaml")["seeds"]
-    assert len(seeds) >= 2  # several independent items run side by side
-    proc = subprocess.run([".venv/bin/python", "-m", "cfb_lib.sweep"], cwd=twin, env=env, capture_output=True,
-                          text=True, timeout=1500)
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    assert "fb@1 finished" in proc.stdout and "results finished" in proc.stdout
-    assert (twin / "results/table1.csv").read_bytes() == (serial / "results/table1.csv").read_bytes()
-    for f in sorted((serial / "metrics").rglob("*.json")):
-        mine = json.loads((twin / f.relative_to(serial)).read_text())
-        assert compare.without_timings(mine) == compare.without_timings(json.loads(f.read_text())), f.name
-    assert compare.main(["--run", str(twin), "--reference", str(serial)]) == 0  # the users' check agrees
-    for f in sorted((serial / "metrics").rglob("*.csv")):
-        assert (twin / f.relative_to(serial)).read_bytes() == f.read_bytes(), f.name
-    status = subprocess.run([".venv/bin/dvc", "status"], cwd=twin, env=env, capture_output=True, text=True)
+    """Items run side by side by the sweep (separate processes, one thread each) equal the serial run's."""
+    full, _, serial, env, _ = smoke_repo
+    seeds = config.load_params(full / "params.yaml")["seeds"]
+    assert len(seeds) >= 2  # several independent items ran side by side
+    out = (full / "sweep.log").read_text()
+    assert "fb@1 finished" in out and "collect@top_left finished" in out and "results finished" in out
+    metrics = ["metrics/fb_seed1.json", "metrics/clf_seed1.json", "metrics/td7/seed1.json",
+               *(str(p.relative_to(serial)) for p in (serial / "metrics/collect").glob("*.json"))]
+    assert len(metrics) == 7
+    for f in metrics:
+        mine, ref = (json.loads((r / f).read_text()) for r in (full, serial))
+        assert compare.without_timings(mine) == compare.without_timings(ref), f
+    for f in ["metrics/fb_seed1_curve.csv", "metrics/td7/seed1_curves.csv", "data/models/fb/seed1.pt",
+              *(str(p.relative_to(serial)) for p in (serial / "data/datasets").glob("*.npz")),
+              *(str(p.relative_to(serial)) for p in (serial / "data/models/clf/seed1").glob("*.pt")),
+              *(str(p.relative_to(serial)) for p in (serial / "data/models/td7/seed1").glob("*"))]:
+        assert (full / f).read_bytes() == (serial / f).read_bytes(), f
+    status = subprocess.run([".venv/bin/dvc", "status"], cwd=full, env=env, capture_output=True, text=True)
     assert status.returncode == 0 and "changed" not in status.stdout, status.stdout
     # a second sweep finds nothing to do
-    again = subprocess.run([".venv/bin/python", "-m", "cfb_lib.sweep"], cwd=twin, env=env, capture_output=True,
+    again = subprocess.run([".venv/bin/python", "-m", "cfb_lib.sweep"], cwd=full, env=env, capture_output=True,
                            text=True, timeout=600)
     assert again.returncode == 0 and "started" not in again.stdout, again.stdout
 
+
+@pytest.mark.slow
+def test_td7_stage_reuses_the_oracles_it_has(smoke_repo):
+    """A re-run of td7@0 with unchanged settings, data and code (what adding a context does to the existing
+    oracles) loads every stored oracle instead of training it, and reports the same returns."""
+    serial, _, _, env = smoke_repo[:4]  # the sweep's whole run
+    before = (serial / "metrics/td7/seed0.json").read_bytes()
+    proc = subprocess.run([".venv/bin/dvc", "repro", "-f", "-s", "td7@0"], cwd=serial, env=env, capture_output=True,
+                          text=True, timeout=900)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    seconds = json.loads((serial / "metrics/td7_seconds_seed0.json").read_text())
+    cells = json.loads(before)["returns"]
+    assert seconds["train_seconds_this_call"] == {} and len(seconds["reused"]) == len({(r["context"], r["task"]) for r in cells})
+    assert (serial / "metrics/td7/seed0.json").read_bytes() == before

@@ -88,9 +88,9 @@ def test_the_notebooks_that_pool_seeds_parse_them():
 # ----------------------------------------------------------------------------- 4. ExORL as a DVC dep
 
 
-def test_exorl_folder_is_a_dependency_of_the_data_stage():
-    data_stage = yaml.safe_load((ROOT / "dvc.yaml").read_text())["stages"]["data"]
-    assert check.EXORL_DIR in data_stage["deps"]
+def test_exorl_folder_is_a_dependency_of_the_collect_stages():
+    collect = yaml.safe_load((ROOT / "dvc.yaml").read_text())["stages"]["collect"]["do"]
+    assert check.EXORL_DIR in collect["deps"]
     assert (ROOT / check.EXORL_DIR / "README.md").is_file()  # the dependency exists in every clone
     ignored = subprocess.run(["git", "check-ignore", "-q", f"{check.EXORL_DIR}/README.md"], cwd=ROOT)
     assert ignored.returncode == 1, "data/exorl/README.md must be tracked"
@@ -174,7 +174,7 @@ def test_documented_commands_work_without_an_activated_environment_and_a_typo_ke
     proc = subprocess.run(dvc + ["repro"], cwd=repo, env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode != 0
     assert "unknown key data.train_step" in proc.stdout + proc.stderr
-    assert "check" in proc.stdout + proc.stderr and "Running stage 'data'" not in proc.stdout
+    assert "check" in proc.stdout + proc.stderr and "Running stage 'collect@" not in proc.stdout
     assert {f: (repo / f).read_bytes() for f in kept} == kept
     # make repro STAGE=... is the Makefile's form of the same command
     assert "repro:" in (ROOT / "Makefile").read_text()

@@ -16,12 +16,15 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_items_come_from_dvc_yaml_in_dependency_order():
     items = sweep.load_items(ROOT)
     seeds = yaml.safe_load((ROOT / "params.yaml").read_text())["seeds"]
-    assert set(items) == {"check", "data", "cfb", "dataset_size", "results",
+    contexts = yaml.safe_load((ROOT / "params.yaml").read_text())["contexts"]
+    assert set(items) == {"check", "data", "cfb", "dataset_size", "results", *(f"collect@{c}" for c in contexts),
                           *(f"{s}@{i}" for s in ("fb", "classifiers", "td7") for i in seeds)}
     stages = yaml.safe_load((ROOT / "dvc.yaml").read_text())["stages"]
     assert items["check"].cmd == stages["check"]["cmd"]  # the same command DVC runs
     assert items["fb@0"].cmd == stages["fb"]["do"]["cmd"].replace("${item}", "0")
-    assert set(items["fb@0"].after) == {"check", "data"}
+    assert set(items["fb@0"].after) == {"check", "collect@train"}  # train.npz only: a new context keeps FB
+    assert {f"collect@{c}" for c in contexts} <= set(items["classifiers@0"].after)
+    assert items["td7@0"].persist == ["data/models/td7/seed0"] and items["fb@0"].persist == []
     assert {"fb@0", "classifiers@0"} <= set(items["cfb"].after) and "td7@0" in items["results"].after
     assert {"fb@0", "td7@0"} <= set(items["dataset_size"].after)
     order = sweep.topological(items)
@@ -73,7 +76,7 @@ def test_a_failed_item_blocks_its_dependants_keeps_its_log_and_a_rerun_skips_fin
 
 def test_targets_bring_their_upstream_items_and_nothing_else():
     items = sweep.load_items(ROOT)
-    assert set(sweep.with_upstream(items, ["fb@0"])) == {"check", "data", "fb@0"}
+    assert set(sweep.with_upstream(items, ["fb@0"])) == {"check", "collect@train", "fb@0"}
     assert "td7@0" not in sweep.with_upstream(items, ["cfb"])
     with pytest.raises(ValueError, match="unknown stage 'fb@99'"):
         sweep.with_upstream(items, ["fb@99"])

@@ -408,6 +408,14 @@ def test_save_load_round_trip(tmp_path):
     out = td7.make_policy(loaded)(obs.numpy())
     assert out.shape == (5, 2) and out.dtype == np.float32
     np.testing.assert_array_equal(out, agent.act(obs).numpy())
+    # the key a stage reuses a finished oracle by: recorded when given, None otherwise or when unreadable
+    assert td7.agent_key(tmp_path / "agent.pt") is None
+    td7.save_agent(agent, tmp_path / "keyed.pt", key="td7_a_b_seed0_1234/abcd")
+    assert td7.agent_key(tmp_path / "keyed.pt") == "td7_a_b_seed0_1234/abcd"
+    assert td7.load_agent(tmp_path / "keyed.pt").step == 12
+    assert td7.agent_key(tmp_path / "missing.pt") is None
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    assert td7.agent_key(tmp_path / "bad.pt") is None
 
 
 def assert_same(a, b, where="checkpoint"):

@@ -4,8 +4,6 @@
 fb@0: FB model of the 60k-update run; being re-trained to 300k updates on this run's datasets
 fb@1: FB model of the 60k-update run; being re-trained to 300k updates on this run's datasets
 fb@2: FB model of the 60k-update run; to be re-trained to 300k updates on this run's datasets
-classifiers@1: classifiers of the previous datasets; to be re-run on this run's datasets (independent of FB)
-classifiers@2: classifiers of the previous datasets; to be re-run on this run's datasets (independent of FB)
 td7@0: 16k-update oracles of the previous datasets; to be re-trained to convergence
 td7@1: 16k-update oracles of the previous datasets; to be re-trained to convergence
 td7@2: 16k-update oracles of the previous datasets; to be re-trained to convergence
