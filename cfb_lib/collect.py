@@ -40,8 +40,9 @@ def run(name: str, params_path: str | os.PathLike = "params.yaml", root: str | o
     collected = data_lib.collect_many(jobs, cfg, root / CACHE_DIR, progress=progress)  # side by side (data.workers)
     wall = time.perf_counter() - t0
     if exorl:
+        t1 = time.perf_counter()
         ds = data_lib.load_exorl(root / cfg.exorl_dir)
-        ds.timing = {"seconds": round(time.perf_counter() - t0 - wall, 2), **common.machine_info()}
+        ds.timing = {"seconds": round(time.perf_counter() - t1, 2), **common.machine_info()}
     else:
         ds = collected[0]
     baseline = collected[-1] if cfg.random_baseline_steps != 0 else None

@@ -690,9 +690,15 @@ TRAINING_CODE = ("td7",)
 """modules whose code (with what they import) a trained oracle depends on (`common.code_digest`)"""
 
 
+def oracle_key(run_dir: str | Path) -> str:
+    """What a finished oracle depends on: its checkpoint folder's name (settings and labelled data) and the
+    digest of the training code; a stored model with this key is reused instead of retrained."""
+    return f"{Path(run_dir).name}/{common.code_digest(TRAINING_CODE)}"
+
+
 def save_agent(agent: TD7Agent, path: str | Path, key: str | None = None) -> Path:
-    """Save the networks (no optimisers) and the config as a plain dict, atomically. `key` (the name of
-    the run's checkpoint folder: its settings and data) lets a later stage reuse the file (`agent_key`)."""
+    """Save the networks (no optimisers) and the config as a plain dict, atomically. `key` (`oracle_key`)
+    lets a later stage reuse the file (`agent_key`)."""
     state = {
         "format": _AGENT_FORMAT,
         "config": _config_dict(agent.cfg),

@@ -67,7 +67,7 @@ for ctx_name, task in RUNS:
     # checkpoint folder keyed on the config and the labelled data's content: other data, new folder
     run_dir = td7_lib.stage_run_dir(CFG, ctx_name, task, arrays)
     model, curve_file = MODELS / f"{ctx_name}_{task}.pt", MODELS / f"{ctx_name}_{task}_curve.csv"
-    key = f"{run_dir.name}/{common.code_digest(td7_lib.TRAINING_CODE)}"  # settings, data and training code
+    key = td7_lib.oracle_key(run_dir)  # settings, data and training code
     t0 = time.perf_counter()
     if td7_lib.agent_key(model) == key and curve_file.exists():
         # this oracle's settings and data are those of the stored model (e.g. after adding a context)

@@ -414,6 +414,8 @@ def test_save_load_round_trip(tmp_path):
     assert td7.agent_key(tmp_path / "keyed.pt") == "td7_a_b_seed0_1234/abcd"
     assert td7.load_agent(tmp_path / "keyed.pt").step == 12
     assert td7.agent_key(tmp_path / "missing.pt") is None
+    key = td7.oracle_key(tmp_path / "td7_a_b_seed0_1234")
+    assert key.startswith("td7_a_b_seed0_1234/") and key == td7.oracle_key("elsewhere/td7_a_b_seed0_1234")
     (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
     assert td7.agent_key(tmp_path / "bad.pt") is None
 
