@@ -97,7 +97,7 @@ fb:                      # Forward-Backward (paper: Table 3 = profiles/paper.yam
   z_mix_ratio: 0.5
   policy_noise: 0.2
   noise_clip: 0.3
-  num_steps: 300000      # trained across several sittings from the stored checkpoints (issue: FB at 300k; docs/fb_study.md)
+  num_steps: 300000      # trained across several sittings from the stored checkpoints (docs/fb_study.md)
   inference_labels: 10000
   log_every: 500
   eval_every: 10000

@@ -6,12 +6,14 @@ asked test context: FB, CFB with the classifiers' Δr (`data/models/clf/seed<s>/
 `evaluation.rollouts` episodes each, with z from the seed's inference labels (as the `cfb` stage does).
 Each (seed, update, context) point is cached as JSON in `data/cache/ceiling/` (keyed on the snapshot's bytes
 and the settings), so a re-run after more training evaluates only the new snapshots. Writes
-`results/ceiling_vs_updates.csv` (each seed's IQM over its rollouts) and `figures/ceiling_vs_updates.{png,pdf}`:
-the ceiling (best penalty per point), CFB and FB against updates, the mean over seeds with the range of the
-seeds as a band.
+`results/ceiling_vs_updates.csv` (each seed's IQM over its rollouts), `results/ceiling_vs_updates_pooled.csv`
+(the IQM of the seeds' pooled rollouts with 95 % bootstrap CIs) and `figures/ceiling_vs_updates.{png,pdf}`:
+the ceiling (best penalty per seed and point), CFB and FB against updates, CIs as bands. `--variant` adds an
+FB run with other settings (a capacity trial), dashed.
 
     python benchmarks/ceiling_vs_updates.py --seeds 0 --contexts top_left
     python benchmarks/ceiling_vs_updates.py --seeds 0 1 2 --contexts top_left top_middle middle_right
+    python benchmarks/ceiling_vs_updates.py --seeds 0 1 --variant arch.b_hidden_dim=256 arch.f_hidden_dim=256
 """
 
 from __future__ import annotations
@@ -67,49 +69,117 @@ def point(model_path: Path, seed: int, ctx: envs.Context, labels, env_cfg, eval_
     return rec
 
 
+def setup(P: dict) -> tuple[ev.EnvConfig, ev.EvalConfig]:
+    """Torch threads from `runtime`; the `env` and `evaluation` configs (shared by the studies on snapshots)."""
+    common.setup_torch(config.from_dict(common.RuntimeConfig, P["runtime"], "runtime"))
+    return (config.from_dict(ev.EnvConfig, P["env"], "env"),
+            config.from_dict(ev.EvalConfig, P["evaluation"], "evaluation"))
+
+
+def seed_snapshots(P: dict, train, seeds: list[int], update: int) -> dict[int, tuple[Path, object]]:
+    """seed -> (snapshot model_<update>.pt of its fb@<seed> stage run, its z-inference labels); a seed
+    without that snapshot is reported and left out."""
+    out = {}
+    for seed in seeds:
+        cfg = config.from_dict(fb_lib.FBConfig, {**P["fb"], "seed": seed}, "fb")
+        path = ROOT / fb_lib.stage_run_dir(cfg, train.arrays()) / f"model_{update}.pt"
+        if path.exists():
+            out[seed] = (path, cfb.inference_labels(train, cfg.inference_labels, seed))
+        else:
+            print(f"seed {seed}: no snapshot {path.relative_to(ROOT)}; skipped", flush=True)
+    return out
+
+
+def fb_section(P: dict, sets: list[str]) -> dict:
+    """The params.yaml `fb` section with each `KEY=VALUE` applied (dotted keys reach `arch`; YAML values)."""
+    import copy
+
+    import yaml
+
+    out = copy.deepcopy(P["fb"])
+    for kv in sets:
+        key, _, value = kv.partition("=")
+        *path, last = key.split(".")
+        node = out
+        for k in path:
+            node = node[k]
+        if last not in node:
+            raise config.ConfigError(f"--set {kv}: fb has no setting {key!r}")
+        node[last] = yaml.safe_load(value)
+    return out
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
     ap.add_argument("--contexts", nargs="+", default=["top_left"])
     ap.add_argument("--penalties", type=float, nargs="+", default=list(PENALTIES))
+    ap.add_argument("--variant", nargs="+", default=[], metavar="KEY=VALUE",
+                    help="also evaluate the FB run with these fb settings changed (its stage-run folder, "
+                         "as benchmarks/fb_probe.py --stage-run trains it), drawn dashed beside the default")
+    ap.add_argument("--bootstrap-reps", type=int, default=2000,
+                    help="bootstrap resamples per CI of the pooled table (rliable; the stages use 50,000)")
     ap.add_argument("--params", default=str(ROOT / "params.yaml"))
     a = ap.parse_args(argv)
     P = config.load_params(a.params)
-    common.setup_torch(config.from_dict(common.RuntimeConfig, P["runtime"], "runtime"))
-    env_cfg = config.from_dict(ev.EnvConfig, P["env"], "env")
-    eval_cfg = config.from_dict(ev.EvalConfig, P["evaluation"], "evaluation")
+    env_cfg, eval_cfg = setup(P)
     contexts = envs.load_contexts(P)
     train = data.load_dataset(ROOT / "data/datasets/train.npz")
     cache_dir = ROOT / "data/cache/ceiling"
+    runs = {"default": fb_section(P, [])}
+    if a.variant:
+        runs[" ".join(a.variant)] = fb_section(P, a.variant)
     rows = []
-    for seed in a.seeds:
-        cfg = config.from_dict(fb_lib.FBConfig, {**P["fb"], "seed": seed}, "fb")
-        run_dir = ROOT / fb_lib.stage_run_dir(cfg, train.arrays())
-        snaps = snapshots(run_dir)
-        if not snaps:
-            print(f"seed {seed}: no snapshots in {run_dir.relative_to(ROOT)} (fb.snapshot_every)")
-        labels = cfb.inference_labels(train, cfg.inference_labels, seed)
-        for update, path in snaps.items():
-            for name in a.contexts:
-                ctx = contexts[name]
-                rec = point(path, seed, ctx, labels, env_cfg, eval_cfg, a.penalties,
-                            ROOT / f"data/models/clf/seed{seed}/{name}.pt", cache_dir)
-                best = max(rec["true"], key=lambda p: ev.iqm(rec["true"][p]))
-                row = {"seed": seed, "update": update, "context": name, "FB": ev.iqm(rec["FB"]),
-                       "CFB": ev.iqm(rec["CFB"]) if "CFB" in rec else np.nan,
-                       **{f"true_{p}": ev.iqm(v) for p, v in sorted(rec["true"].items(), key=lambda kv: float(kv[0]))},
-                       "best_penalty": float(best), "ceiling": ev.iqm(rec["true"][best])}
-                rows.append(row)
-                print({k: (round(v, 1) if isinstance(v, float) else v) for k, v in row.items()}, flush=True)
+    for fb_name, section in runs.items():
+        for seed in a.seeds:
+            cfg = config.from_dict(fb_lib.FBConfig, {**section, "seed": seed}, "fb")
+            run_dir = ROOT / fb_lib.stage_run_dir(cfg, train.arrays())
+            snaps = snapshots(run_dir)
+            if not snaps:
+                print(f"{fb_name}, seed {seed}: no snapshots in {run_dir.relative_to(ROOT)} (fb.snapshot_every)")
+            labels = cfb.inference_labels(train, cfg.inference_labels, seed)
+            for update, path in snaps.items():
+                for name in a.contexts:
+                    ctx = contexts[name]
+                    # The classifiers do not depend on FB: the default run's serve every variant.
+                    rec = point(path, seed, ctx, labels, env_cfg, eval_cfg, a.penalties,
+                                ROOT / f"data/models/clf/seed{seed}/{name}.pt", cache_dir)
+                    best = max(rec["true"], key=lambda p: ev.iqm(rec["true"][p]))
+                    row = {"fb": fb_name, "seed": seed, "update": update, "context": name, "FB": ev.iqm(rec["FB"]),
+                           "CFB": ev.iqm(rec["CFB"]) if "CFB" in rec else np.nan,
+                           **{f"true_{p}": ev.iqm(v) for p, v in sorted(rec["true"].items(), key=lambda kv: float(kv[0]))},
+                           "best_penalty": float(best), "ceiling": ev.iqm(rec["true"][best])}
+                    print({k: (round(v, 1) if isinstance(v, float) else v) for k, v in row.items()}, flush=True)
+                    rows.append({**row, "returns": {"FB": rec["FB"], "CFB": rec.get("CFB"), "ceiling": rec["true"][best]}})
     if not rows:
         return
-    table = pd.DataFrame(rows)
+    table = pd.DataFrame([{k: v for k, v in r.items() if k != "returns"} for r in rows])
     common.atomic_write_text(ROOT / "results/ceiling_vs_updates.csv", table.round(2).to_csv(index=False))
-    plot(table, a.contexts)
+    pooled = pooled_table(rows, a.bootstrap_reps, eval_cfg.bootstrap_seed)
+    common.atomic_write_text(ROOT / "results/ceiling_vs_updates_pooled.csv", pooled.round(1).to_csv(index=False))
+    plot(pooled, a.contexts)
 
 
-def plot(table: pd.DataFrame, contexts: list[str]) -> None:
-    """Mean over seeds of each seed's IQM against updates; the band spans the seeds (with more than one)."""
+def pooled_table(rows: list[dict], reps: int, seed: int) -> pd.DataFrame:
+    """Per (fb run, context, update, method): IQM of the seeds' pooled rollouts with its 95 % bootstrap CI.
+    The ceiling pools each seed's best-penalty rollouts (the best penalty is chosen per seed)."""
+    groups: dict[tuple, list] = {}
+    for r in rows:
+        for method, ret in r["returns"].items():
+            if ret is not None:
+                groups.setdefault((r["fb"], r["context"], r["update"], method), []).append((r["seed"], ret))
+    out = []
+    for (fb_name, context, update, method), items in groups.items():
+        x = np.concatenate([np.asarray(ret, dtype=float) for _, ret in items])
+        m, lo, hi = ev.iqm_ci(x, reps=reps, seed=seed)
+        out.append({"fb": fb_name, "context": context, "update": update, "method": method,
+                    "seeds": " ".join(str(s) for s, _ in items), "iqm": m, "ci_low": lo, "ci_high": hi})
+    return pd.DataFrame(out).sort_values(["fb", "context", "method", "update"]).reset_index(drop=True)
+
+
+def plot(pooled: pd.DataFrame, contexts: list[str]) -> None:
+    """IQM of the seeds' pooled rollouts against updates, with the 95 % bootstrap CI as a band; a variant
+    FB run (if any) dashed, without bands."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -117,24 +187,27 @@ def plot(table: pd.DataFrame, contexts: list[str]) -> None:
 
     from cfb_lib import plots
 
-    fig, axes = plt.subplots(1, len(contexts), figsize=(4.6 * len(contexts), 3.4), squeeze=False)
+    fig, axes = plt.subplots(1, len(contexts), figsize=(5.4 * len(contexts), 3.8), squeeze=False)
     for ax, name in zip(axes[0], contexts):
-        sub = table[table.context == name]
-        for col, colour, label in (("ceiling", "#27ae60", "CFB, true Δr (best penalty)"),
-                                   ("CFB", "#c0392b", "CFB (classifiers)"), ("FB", "#2c3e50", "FB")):
-            g = sub.groupby("update")[col]
-            x = np.array(sorted(sub["update"].unique()))
-            m = g.mean().reindex(x).to_numpy()
-            lo, hi = g.min().reindex(x).to_numpy(), g.max().reindex(x).to_numpy()
-            ax.plot(x / 1e3, m, "o-", color=colour, label=label, ms=4)
-            if sub.seed.nunique() > 1:
-                ax.fill_between(x / 1e3, lo, hi, color=colour, alpha=0.15)
-        seeds = sorted(sub.seed.unique())
-        ax.set(xlabel="FB updates (thousands)", ylabel="return (IQM of 10 rollouts)", ylim=(0, 1000),
+        sub = pooled[pooled.context == name]
+        for fb_name in sorted(sub.fb.unique(), key=lambda n: n != "default"):
+            dashed = fb_name != "default"
+            for method, colour, label in (("ceiling", "#27ae60", "CFB, true Δr (best penalty)"),
+                                          ("CFB", "#c0392b", "CFB (classifiers)"), ("FB", "#2c3e50", "FB")):
+                g = sub[(sub.fb == fb_name) & (sub.method == method)].sort_values("update")
+                if g.empty or (dashed and method == "CFB"):
+                    continue
+                seeds = g.seeds.iloc[-1]
+                lab = f"{label}" + (f" [{fb_name}]" if dashed else "")
+                ax.plot(g["update"] / 1e3, g["iqm"], "s--" if dashed else "o-", color=colour, label=lab, ms=4,
+                        alpha=0.8 if dashed else 1.0)
+                if not dashed:
+                    ax.fill_between(g["update"] / 1e3, g["ci_low"], g["ci_high"], color=colour, alpha=0.12)
+        ax.set(xlabel="FB updates (thousands)", ylabel="return (IQM, 95 % CI)", ylim=(0, 1000),
                xlim=(0, 1.1 * sub["update"].max() / 1e3),
-               title=f"{name} (seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, seeds))})")
+               title=f"{name}: seeds {seeds} pooled, 10 rollouts each")
         ax.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=8, loc="upper left")
+    axes[0][0].legend(fontsize=7.5, loc="upper left")
     fig.tight_layout()
     plots.savefig(fig, "ceiling_vs_updates", ROOT / "figures")
 

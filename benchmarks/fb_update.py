@@ -42,15 +42,23 @@ import torch
 import torch.nn.functional as nnf
 from torch import nn
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
 
 from cfb_lib.fb import FBAgent, FBArch, FBConfig, ForwardMap  # noqa: E402
 
+def _default_preset() -> dict:
+    """The `default` profile's FB widths and batch, read from params.yaml (so the benchmark follows it)."""
+    from cfb_lib import config
+
+    fb = config.section(config.load_params(str(ROOT / "params.yaml")), "fb")
+    arch = {k: v for k, v in fb["arch"].items() if k != "b_input"}
+    return dict(arch=arch, batch_size=fb["batch_size"])
+
+
 ARCHS = {
-    "paper": dict(arch={}, batch_size=512),
-    "default": dict(arch=dict(preprocessor_hidden_dim=256, preprocessor_output_dim=256, f_hidden_dim=256,
-                              actor_hidden_dim=256, b_hidden_dim=256, b_hidden_layers=3, z_dim=100),
-                    batch_size=256),
+    "paper": lambda: dict(arch={}, batch_size=512),
+    "default": _default_preset,
 }
 
 
@@ -172,7 +180,7 @@ def main(argv=None) -> dict:
 
     if args.threads:
         torch.set_num_threads(args.threads)
-    preset = ARCHS[args.arch]
+    preset = ARCHS[args.arch]()
     arch = dict(preset["arch"])
     arch.update({k: getattr(args, k) for k in FBArch.__dataclass_fields__ if getattr(args, k) is not None})
     batch = args.batch_size or preset["batch_size"]

@@ -168,7 +168,7 @@ def task_z(model, labels: "Dataset", task: str, env_cfg, classifier=None, delta_
 
 
 def delta_r_weight(model, labels: "Dataset", task: str, env_cfg, classifier) -> dict:
-    """How much of CFB's z comes from Δr rather than the task reward (the FB issue's Eq. 3 check).
+    """How much of CFB's z comes from Δr rather than the task reward (the Eq. 3 check of the FB study).
 
     With e_r = mean_k r_k B(s'_k) and e_Δ = mean_k Δr_k B(s'_k) (CFB's z is the direction of e_r + e_Δ):
     `ratio` = ‖e_Δ‖ / ‖e_r‖ (> 1: Δr dominates z), `cos_fb_cfb` = cos(z_FB, z_CFB) (1: Δr changes nothing),

@@ -166,12 +166,16 @@ def load_params(path: str | os.PathLike | None = None) -> dict:
 
 
 def merge(base: dict, overlay: dict, where: str = "") -> dict:
-    """Recursive dict merge: `overlay` wins; a key absent from `base` is an error (catches typos in profiles)."""
+    """Recursive dict merge: `overlay` wins; a key absent from `base` is an error (catches typos in profiles),
+    except a new context under `contexts` (a profile may add contexts, as profiles/distance.yaml does)."""
     out = copy.deepcopy(base)
     for k, v in overlay.items():
         key = f"{where}.{k}" if where else k
-        if k not in out:
+        if k not in out and where != "contexts":
             raise ConfigError(f"profile key {key} does not exist in params.yaml")
+        if k not in out:
+            out[k] = copy.deepcopy(v)
+            continue
         if isinstance(v, dict) and isinstance(out[k], dict) and v:
             out[k] = merge(out[k], v, key)
         else:

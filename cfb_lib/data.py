@@ -397,6 +397,8 @@ def collect(context: str | envs.Context, steps: int, n_envs: int = 16, seed: int
     meta = {"context": ctx.name, "obstacles": [dataclasses.asdict(b) for b in ctx.obstacles], "seed": seed,
             "agent": agent, "rnd": dataclasses.asdict(rnd_cfg) if learner else None, "steps": total,
             "n_envs": n_envs, "stagger": stagger, "updates": updates}
+    if ctx.spawn is not None:  # recorded only where set, so the files of contexts without one keep their bytes
+        meta["spawn"] = [list(c) for c in ctx.spawn]
     if starts != "spawn":  # recorded only when not the default, so spawn-start files keep their bytes
         meta["starts"] = starts
     ds = Dataset(**buf, meta=meta)
@@ -412,7 +414,7 @@ def collect_cached(context: envs.Context, steps: int, cfg: DataConfig, cache_dir
     collector's code collects afresh. Its timing is kept beside it (`.json`), not in the dataset, so
     identical collections are identical files."""
     agent = agent or cfg.agent
-    key = {"context": dataclasses.asdict(context), "steps": steps, "n_envs": cfg.n_envs, "seed": cfg.seed,
+    key = {"context": context.key(), "steps": steps, "n_envs": cfg.n_envs, "seed": cfg.seed,
            "agent": agent, "rnd": dataclasses.asdict(cfg.rnd) if agent == "rnd" else None,
            "stagger": cfg.stagger, "starts": cfg.starts_of(context), "code": common.code_digest(COLLECTION_CODE)}
     starts = key["starts"]

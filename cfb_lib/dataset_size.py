@@ -85,7 +85,7 @@ def run_point(point: Point, s: Settings) -> dict:
 def cache_path(point: Point, s: Settings, cache_dir: str | os.PathLike) -> Path:
     """Where the point's result is kept: a hash of its settings, of its three input files' bytes and of the
     code that computes it (`common.code_digest`: comments and docstrings do not count)."""
-    key = {"code": common.code_digest(POINT_CODE), "seed": point.seed, "context": dataclasses.asdict(point.context),
+    key = {"code": common.code_digest(POINT_CODE), "seed": point.seed, "context": point.context.key(),
            "size": point.size, "classifiers": s.classifiers, "env": dataclasses.asdict(s.env),
            "evaluation": dataclasses.asdict(s.evaluation), "labels": s.labels, "delta_r_scale": s.delta_r_scale,
            "files": [common.file_digest(p) for p in (point.train_path, point.test_path, point.model_path)]}

@@ -41,7 +41,7 @@ TARGETS = {  # goal positions of the four reach tasks
     "reach_bottom_right": (0.15, -0.15),
 }
 TASKS = tuple(TARGETS)
-REWARDS = ("dense", "sparse", "linear")
+REWARDS = ("dense", "sparse", "linear", "cone")
 SPARSE_BOUND = 0.015  # ExORL: reward 1 inside a 1.5 cm ball around the target
 SPARSE_MARGIN = 0.015  # ExORL's gaussian margin
 DEFAULT_DENSE_MARGIN = 0.05  # our dense reward: same tolerance, wider margin (see docs/deviations.md)
@@ -107,6 +107,8 @@ class Context:
     name: str
     obstacles: tuple[Box, ...] = ()
     task: str | None = None
+    spawn: tuple[tuple[float, float], tuple[float, float]] | None = None
+    """(low, high) corners of the evaluation spawn rectangle of the ball centre; None: ExORL's square"""
 
     def __post_init__(self) -> None:
         check_context_name(self.name)
@@ -114,16 +116,40 @@ class Context:
         object.__setattr__(self, "obstacles", obstacles)
         if self.task is not None and self.task not in TARGETS:
             raise ValueError(f"context {self.name!r}: unknown task {self.task!r} (tasks: {', '.join(TASKS)})")
-        if not self.spawn_free_mask(_SPAWN_PROBE).any():
+        if self.spawn is not None:
+            lo, hi = (tuple(float(v) for v in corner) for corner in self.spawn)
+            if len(lo) != 2 or len(hi) != 2 or not (lo[0] < hi[0] and lo[1] < hi[1]):
+                raise ValueError(f"context {self.name!r}: spawn needs low < high corners (x, y), got {self.spawn}")
+            if max(abs(v) for v in lo + hi) > JOINT_RANGE:
+                raise ValueError(f"context {self.name!r}: spawn {self.spawn} leaves the ball's range "
+                                 f"(|x|, |y| <= {JOINT_RANGE})")
+            object.__setattr__(self, "spawn", (lo, hi))
+        lo, hi = self.spawn_box
+        if not self.spawn_free_mask(_SPAWN_UNIT * (hi - lo) + lo).any():
             raise ValueError(
                 f"context {self.name!r}: the obstacles cover the whole spawn area "
-                f"[{SPAWN_LOW[0]}, {SPAWN_HIGH[0]}] x [{SPAWN_LOW[1]}, {SPAWN_HIGH[1]}]"
+                f"[{lo[0]}, {hi[0]}] x [{lo[1]}, {hi[1]}]"
             )
         if self.task is not None and self.obstacles and not target_reachable(self, self.task):
             raise ValueError(
                 f"context {self.name!r}: the target of {self.task} at {TARGETS[self.task]} cannot be reached "
                 "from the spawn area (the obstacles seal its room or cover it)"
             )
+
+    @property
+    def spawn_box(self) -> tuple[np.ndarray, np.ndarray]:
+        """(low [2], high [2]) of the evaluation spawn rectangle: the context's own, else ExORL's square."""
+        if self.spawn is None:
+            return SPAWN_LOW, SPAWN_HIGH
+        return np.asarray(self.spawn[0]), np.asarray(self.spawn[1])
+
+    def key(self) -> dict:
+        """The context as a plain dict for cache keys and metadata; `spawn` only where it is set, so that
+        the keys of contexts without one are those of earlier versions."""
+        out = dataclasses.asdict(self)
+        if self.spawn is None:
+            del out["spawn"]
+        return out
 
     @property
     def walls(self) -> tuple[Box, ...]:
@@ -148,7 +174,7 @@ class Context:
 
 
 _g = np.linspace(0.0, 1.0, 29)
-_SPAWN_PROBE = np.stack(np.meshgrid(_g, _g), -1).reshape(-1, 2) * (SPAWN_HIGH - SPAWN_LOW) + SPAWN_LOW
+_SPAWN_UNIT = np.stack(np.meshgrid(_g, _g), -1).reshape(-1, 2)  # [841, 2] probe of the unit square
 
 
 def target_reachable(context: Context, task: str, cell: float = 0.01) -> bool:
@@ -158,18 +184,24 @@ def target_reachable(context: Context, task: str, cell: float = 0.01) -> bool:
 
 
 def context_from_dict(name: str, spec: dict) -> Context:
-    """Build a Context from its params.yaml entry: {task: ..., obstacles: [{center: [x, y], half_size: [hx, hy]}]}."""
+    """Build a Context from its params.yaml entry: {task: ..., obstacles: [{center: [x, y], half_size: [hx, hy]}],
+    spawn (optional): {low: [x, y], high: [x, y]}}."""
     if not isinstance(spec, dict):
         raise ValueError(f"context {name!r}: expected a mapping, got {spec!r}")
-    unknown = set(spec) - {"task", "obstacles"}
+    unknown = set(spec) - {"task", "obstacles", "spawn"}
     if unknown:
-        raise ValueError(f"context {name!r}: unknown key {sorted(unknown)[0]!r} (valid: task, obstacles)")
+        raise ValueError(f"context {name!r}: unknown key {sorted(unknown)[0]!r} (valid: task, obstacles, spawn)")
+    spawn = spec.get("spawn")
+    if spawn is not None:
+        if not isinstance(spawn, dict) or set(spawn) != {"low", "high"}:
+            raise ValueError(f"context {name!r}: spawn needs exactly the keys low and high, got {spawn!r}")
+        spawn = (tuple(spawn["low"]), tuple(spawn["high"]))
     boxes = []
     for i, b in enumerate(spec.get("obstacles") or []):
         if not isinstance(b, dict) or set(b) != {"center", "half_size"}:
             raise ValueError(f"context {name!r}: obstacle {i} needs exactly the keys center and half_size")
         boxes.append(Box(tuple(b["center"]), tuple(b["half_size"])))
-    return Context(name=name, obstacles=tuple(boxes), task=spec.get("task"))
+    return Context(name=name, obstacles=tuple(boxes), task=spec.get("task"), spawn=spawn)
 
 
 def load_contexts(params: dict | None = None) -> dict[str, Context]:
@@ -236,6 +268,7 @@ def reward(
     sparse: tolerance(d, bounds=(0, 0.015), margin=0.015, gaussian) x control factor (ExORL exactly).
     dense:  tolerance(d, bounds=(0, 0.015), margin=`margin`, gaussian) x control factor.
     linear: clip(1 - d / D, 0, 1) x control factor, D the arena diagonal (the paper's words read literally).
+    cone:   clip(1 - d / `margin`, 0, 1) x control factor: `linear` within a radius of `margin` m, 0 beyond.
     """
     target = np.asarray(TARGETS[check_task(task)])
     d = np.linalg.norm(np.asarray(next_obs, dtype=np.float64)[..., :2] - target, axis=-1)
@@ -247,6 +280,10 @@ def reward(
         near = dm_rewards.tolerance(d, bounds=(0, SPARSE_BOUND), margin=margin)
     elif kind == "linear":
         near = np.clip(1.0 - d / ARENA_DIAGONAL, 0.0, 1.0)
+    elif kind == "cone":
+        if margin <= 0:
+            raise ValueError(f"cone reward radius must be positive, got {margin}")
+        near = np.clip(1.0 - d / margin, 0.0, 1.0)
     else:
         raise ValueError(f"unknown reward {kind!r} (rewards: {', '.join(REWARDS)})")
     return near * control_factor(action)
@@ -324,9 +361,10 @@ class MazeReach(base.Task):
 
     def sample_spawn(self) -> np.ndarray:
         """The ball's start position [2]: uniform in the spawn square, or over the reachable free space."""
+        lo, hi = self.context.spawn_box
         for _ in range(10_000):
             if self.starts == "spawn":
-                xy = self.random.uniform(SPAWN_LOW, SPAWN_HIGH)
+                xy = self.random.uniform(lo, hi)
                 if self.context.spawn_free_mask(xy[None])[0]:
                     return xy
             else:
@@ -448,7 +486,8 @@ def reachable_mask(context: Context, cell: float, inflate: float = BALL_RADIUS) 
     xs, ys = grid_centers(cell)
     X, Y = np.meshgrid(xs, ys)
     free = context.free_mask(np.stack([X, Y], -1).reshape(-1, 2), inflate).reshape(X.shape)
-    seed = free & (X >= SPAWN_LOW[0]) & (X <= SPAWN_HIGH[0]) & (Y >= SPAWN_LOW[1]) & (Y <= SPAWN_HIGH[1])
+    lo, hi = context.spawn_box
+    seed = free & (X >= lo[0]) & (X <= hi[0]) & (Y >= lo[1]) & (Y <= hi[1])
     reach = seed.copy()
     while True:  # grow by 4-neighbourhood until stable
         grown = reach.copy()

@@ -23,9 +23,9 @@ class EnvConfig:
     """The evaluation reward shared by all stages."""
 
     reward: str = "dense"
-    """reward of the reach tasks: dense (default), sparse (ExORL's) or linear"""
+    """reward of the reach tasks: dense (default), sparse (ExORL's), linear or cone"""
     dense_margin: float = envs.DEFAULT_DENSE_MARGIN
-    """gaussian margin (m) of the dense reward"""
+    """distance scale (m) of the reward: the dense reward's gaussian margin, the cone reward's radius"""
 
     def __post_init__(self) -> None:
         if self.reward not in envs.REWARDS:
@@ -290,21 +290,28 @@ def value_map_ascent(value_fn: Callable[[np.ndarray], np.ndarray], context: str 
     return float(right / counted) if counted else float("nan")
 
 
+CALIBRATION_REWARDS = ("dense", "sparse", "linear")  # the data stage's calibration columns
+
+
 def calibration_table(contexts: dict[str, envs.Context], episodes: int = 20, seed: int = 0,
-                      margin: float = envs.DEFAULT_DENSE_MARGIN) -> list[dict]:
+                      margin: float = envs.DEFAULT_DENSE_MARGIN,
+                      forms: dict[str, tuple[str, float]] | None = None) -> list[dict]:
     """Mean return of the planner and the straight-line controller for every (context, task) and reward.
 
     Each controller is rolled out once per (context, task); the returns under every reward are computed
     from the recorded (next state, action) pairs, which is exact because rewards are functions of them.
+    `forms` names the rewards as {column: (kind, margin)}; by default the data stage's columns (every
+    kind of CALIBRATION_REWARDS at `margin`).
     """
+    forms = forms or {kind: (kind, margin) for kind in CALIBRATION_REWARDS}
     rows = []
     for name, ctx in contexts.items():
         for task in envs.TASKS:
             row = {"context": name, "task": task, "context_task": ctx.task == task}
             for ctrl, policy in (("planner", planner.shortest_path(ctx, task)), ("straight", planner.straight_line(task))):
                 out = rollout(policy, ctx, task, episodes, seed, margin=margin, record=True)
-                for kind in envs.REWARDS:
-                    r = envs.reward(task, out["obs"][:, 1:], out["actions"], kind, margin).sum(1)
-                    row[f"{ctrl}_{kind}"] = float(r.mean())
+                for col, (kind, m) in forms.items():
+                    r = envs.reward(task, out["obs"][:, 1:], out["actions"], kind, m).sum(1)
+                    row[f"{ctrl}_{col}"] = float(r.mean())
             rows.append(row)
     return rows

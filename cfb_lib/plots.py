@@ -33,7 +33,7 @@ def draw_maze(ax: matplotlib.axes.Axes, context: envs.Context, task: str | None 
         (cx, cy), (hx, hy) = box.center, box.half_size
         ax.add_patch(Rectangle((cx - hx, cy - hy), 2 * hx, 2 * hy, fc=color, ec="none", alpha=wall_alpha, zorder=3))
     if spawn:
-        lo, hi = envs.SPAWN_LOW, envs.SPAWN_HIGH
+        lo, hi = context.spawn_box
         ax.add_patch(Rectangle(lo, *(hi - lo), fc=SPAWN, alpha=0.12, ec=SPAWN, lw=0.8, ls="--", zorder=2))
         ax.plot(*((lo + hi) / 2), "o", color=SPAWN, ms=6, zorder=4)
     if task is not None:

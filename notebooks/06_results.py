@@ -115,7 +115,7 @@ common.atomic_write_text("results/prob_improvement.csv", poi.round(4).to_csv(ind
 poi.round(3)
 
 # %% [markdown]
-# The issue's acceptance per test context, on returns rounded to 0.01 (as for P(CFB > FB)): the dense
+# The acceptance per test context, on returns rounded to 0.01 (as for P(CFB > FB)): the dense
 # reward's tails give "zero" returns such as 1e-60 against 1e-80, which must not count as CFB > FB.
 
 # %%
@@ -136,7 +136,7 @@ pd.DataFrame(acc).T
 # %% [markdown]
 # ## The TD7 oracle against the planner, and whether it converged
 #
-# Per cell: TD7's IQM over the planner's (the TD7 issue asks for ≥ 0.8 wherever the context's dataset holds
+# Per cell: TD7's IQM over the planner's (the TD7 study asks for ≥ 0.8 wherever the context's dataset holds
 # transitions in the target's room; `room_share` of `metrics/data.json`), and the periodic evaluations of
 # the last quarter of training (`metrics/td7/seed<s>_curves.csv`, mean over seeds): their range and the
 # change from the first to the last of them. A flat last quarter is what "trained until convergence" can

@@ -126,6 +126,11 @@ def test_dense_and_linear_reward_values_and_control_factor():
     assert r[1] == pytest.approx(0.1 ** (0.5 ** 2))
     lin = envs.reward("reach_bottom_left", obs, np.zeros((2, 2)), "linear")
     np.testing.assert_allclose(lin, 1 - np.array([0.065, 0.04]) / envs.ARENA_DIAGONAL)
+    cone = envs.reward("reach_bottom_left", np.array([[tx + 0.05, ty], [tx, ty + 0.25]]), np.zeros((2, 2)),
+                       "cone", margin=0.2)
+    np.testing.assert_allclose(cone, [0.75, 0.0])  # 1 - 0.05 / 0.2; beyond the radius: 0
+    with pytest.raises(ValueError, match="radius"):
+        envs.reward("reach_bottom_left", obs, np.zeros((2, 2)), "cone", margin=0.0)
     # control factor: u = 0 -> 1, |u| = 0.5 -> 0.95, |u| = 1 -> 0.8
     np.testing.assert_allclose(envs.control_factor(np.array([[0, 0], [0.5, -0.5], [1, -1]])), [1, 0.95, 0.8])
     at = np.array([[tx, ty]])
@@ -161,6 +166,29 @@ def test_spawn_redrawn_outside_obstacles():
     assert ctx.spawn_free_mask(xy).all()
     for box in ctx.obstacles:
         assert not box.contains(xy, envs.BALL_RADIUS).any()
+
+
+def test_context_spawn_rectangle():
+    spec = {"task": "reach_top_left", "spawn": {"low": [-0.29, 0.25], "high": [-0.25, 0.29]},
+            "obstacles": [{"center": [-0.231, 0.241], "half_size": [0.01, 0.02]}]}
+    ctx = envs.context_from_dict("cup", spec)
+    xy = envs.spawn_points(200, 0, ctx)
+    assert ((xy >= [-0.29, 0.25]) & (xy <= [-0.25, 0.29])).all()
+    assert ctx.spawn_free_mask(xy).all()
+    # the flood fill of free starts and of the reachability check starts from the context's own rectangle
+    reach = envs.reachable_mask(ctx, 0.01)
+    iy, ix = envs.cells_of(xy, 0.01)
+    assert reach[iy, ix].all()
+    # a context without one keeps the ExORL square and its cache key of earlier versions (no `spawn` key)
+    plain = envs.get_context("top_left")
+    assert plain.spawn is None and "spawn" not in plain.key() and ctx.key()["spawn"] == ((-0.29, 0.25), (-0.25, 0.29))
+    np.testing.assert_array_equal(plain.spawn_box[0], envs.SPAWN_LOW)
+    with pytest.raises(ValueError, match="spawn needs low < high"):
+        envs.context_from_dict("bad", {**spec, "spawn": {"low": [-0.25, 0.25], "high": [-0.29, 0.29]}})
+    with pytest.raises(ValueError, match="spawn needs exactly the keys low and high"):
+        envs.context_from_dict("bad", {**spec, "spawn": {"low": [-0.29, 0.25]}})
+    with pytest.raises(ValueError, match="obstacles cover the whole spawn area"):
+        envs.context_from_dict("bad", {**spec, "obstacles": [{"center": [-0.27, 0.27], "half_size": [0.03, 0.03]}]})
 
 
 def test_clear_errors():

@@ -103,9 +103,9 @@ def smoke_repo(tmp_path_factory):
     env = {k: v for k, v in os.environ.items() if k not in ("VIRTUAL_ENV", "CFB_PYTHON")}
     env.update({"PATH": "/usr/bin:/bin", "DVC_NO_ANALYTICS": "1", "MUJOCO_GL": "disable", "PYTHONPATH": str(full)})
     subprocess.run([".venv/bin/python", "-m", "cfb_lib.config", "smoke"], cwd=full, check=True, env=env)
-    # the stored training state of the default run (checkpoint folders as .dvc files) is not part of a smoke
-    # run: without its objects in this copy's cache, `dvc status` would list it as missing
-    for tracked in (full / "data/checkpoints").glob("*.dvc"):
+    # the stored training and study state of the default run (checkpoint and study folders as .dvc files) is
+    # not part of a smoke run: without its objects in this copy's cache, `dvc status` would list it as missing
+    for tracked in [*(full / "data/checkpoints").glob("*.dvc"), *(full / "data/study").glob("*.dvc")]:
         tracked.unlink()
     serial = tmp_path_factory.mktemp("smoke_serial") / "repo"
     shutil.copytree(full, serial, symlinks=True)

@@ -132,6 +132,16 @@ def test_every_section_is_validated():
     assert "no section 'td7'" in check_error(p)
 
 
+def test_a_profile_may_add_contexts_but_no_other_key():
+    merged = config.merge(params(), config.load_yaml(ROOT / "profiles/distance.yaml"))
+    assert set(params()["contexts"]) < set(merged["contexts"]) and "cup_10cm" in merged["contexts"]
+    assert merged["contexts"]["top_left"] == params()["contexts"]["top_left"]
+    with pytest.raises(config.ConfigError, match="profile key fb.lr_bb does not exist"):
+        config.merge(params(), {"fb": {"lr_bb": 1.0}})
+    p = config.merge(params(), {"contexts": {"mine": {"task": "reach_top_left", "obstcles": []}}})
+    assert "unknown key 'obstcles'" in check_error(p)
+
+
 def test_exponent_floats_that_yaml_reads_as_strings_are_numbers():
     p = config.merge(params(), yaml.safe_load("fb: {lr_b: 1e-6, lr: 3E-4}"))
     assert p["fb"]["lr_b"] == "1e-6"  # PyYAML (YAML 1.1) leaves these as strings
