@@ -143,3 +143,22 @@ def test_flat_from_hand_computed():
     assert ev.flat_from(steps, relapse, scale=1000) is None
     with pytest.raises(ValueError, match="increasing"):
         ev.flat_from([4, 4], [0, 0], scale=1)
+
+
+def test_calibration_table_computes_every_reward_form_from_the_same_rollouts():
+    ctx = {"top_left": envs.get_context("top_left")}
+    forms = {"d5": ("dense", 0.05), "d40": ("dense", 0.4), "lin": ("linear", 0.05),
+             "cone": ("cone", envs.ARENA_DIAGONAL)}
+    rows = ev.calibration_table(ctx, episodes=2, seed=0, forms=forms)
+    default = ev.calibration_table(ctx, episodes=2, seed=0)
+    assert len(rows) == len(envs.TASKS)
+    for row, base in zip(rows, default):
+        assert set(base) == {"context", "task", "context_task"} | {
+            f"{c}_{k}" for c in ("planner", "straight") for k in ev.CALIBRATION_REWARDS}
+        for c in ("planner", "straight"):
+            assert row[f"{c}_d5"] == pytest.approx(base[f"{c}_dense"])  # the same rollouts, the same reward
+            assert row[f"{c}_lin"] == pytest.approx(base[f"{c}_linear"])
+            assert row[f"{c}_cone"] == pytest.approx(row[f"{c}_lin"])  # a cone as wide as the arena is linear
+            assert row[f"{c}_d40"] >= row[f"{c}_d5"]  # a wider margin pays at least as much on every step
+    tl = next(r for r in rows if r["task"] == "reach_top_left")
+    assert tl["straight_d5"] < tl["planner_d5"]  # the obstacle costs the straight line
