@@ -1,11 +1,12 @@
 """Speed of one FB training update (cfb_lib.fb.FBAgent.update, batch sampling included), fp32 and bf16 autocast.
 
     python benchmarks/fb_update.py --arch paper --json [--steps N] [--threads T]
-    python benchmarks/fb_update.py --arch default --f-hidden 512 --batch-size 512 --json
+    python benchmarks/fb_update.py --arch default --f-hidden-dim 512 --batch-size 512 --json
     python benchmarks/fb_update.py --arch default --precisions fp32 --variants eager,fused_heads,compile
 
-Prints the median ms per update over `--steps` timed updates (after `--warmup` untimed ones), the matmul
-GFLOP/s this achieves, and the machine's fp32 (and bf16) GEMM GFLOP/s, measured with a big torch.mm before and
+`--arch default` takes the widths and batch of params.yaml's `fb` section, `--arch paper` those of Table 3;
+each `--<field>` overrides one width. Prints the median ms per update over `--steps` timed updates (after
+`--warmup` untimed ones), the matmul GFLOP/s this achieves, and the machine's fp32 (and bf16) GEMM GFLOP/s, measured with a big torch.mm before and
 after the updates (the median of both series; the peak varies with the load of the machine). `--variants`
 times rewrites of the fp32 update beside the library's own in one run: `fused_heads` (the two F heads as one
 matmul, then batched matmuls) and `compile` (the library's `fb.compile: true`: torch.compile of the update's
@@ -173,8 +174,8 @@ def main(argv=None) -> dict:
     p.add_argument("--gemm-size", type=int, default=4096)
     p.add_argument("--gemm-reps", type=int, default=3, help="big-GEMM repetitions before and after the updates")
     for name in FBArch.__dataclass_fields__:
-        p.add_argument("--" + name.replace("_", "-").replace("preprocessor", "pre"), dest=name, type=int,
-                       default=None, help=f"override arch.{name}")
+        p.add_argument("--" + name.replace("_", "-").replace("preprocessor", "pre"), dest=name,
+                       type=str if name == "b_input" else int, default=None, help=f"override arch.{name}")
     p.add_argument("--batch-size", type=int, default=None)
     args = p.parse_args(argv)
 
