@@ -13,7 +13,8 @@ FB run with other settings (a capacity trial), dashed.
 
     python benchmarks/ceiling_vs_updates.py --seeds 0 --contexts top_left
     python benchmarks/ceiling_vs_updates.py --seeds 0 1 2 --contexts top_left top_middle middle_right
-    python benchmarks/ceiling_vs_updates.py --seeds 0 1 --variant arch.b_hidden_dim=256 arch.f_hidden_dim=256
+    python benchmarks/ceiling_vs_updates.py --seeds 0 1 --variant arch.b_hidden_dim=256 arch.f_hidden_dim=256 \
+        --variant-label "B, F width 256"
 """
 
 from __future__ import annotations
@@ -119,6 +120,7 @@ def main(argv: list[str] | None = None) -> None:
                          "as benchmarks/fb_probe.py --stage-run trains it), drawn dashed beside the default")
     ap.add_argument("--bootstrap-reps", type=int, default=2000,
                     help="bootstrap resamples per CI of the pooled table (rliable; the stages use 50,000)")
+    ap.add_argument("--variant-label", default=None, help="the variant's name in the figure (default: its settings)")
     ap.add_argument("--params", default=str(ROOT / "params.yaml"))
     a = ap.parse_args(argv)
     P = config.load_params(a.params)
@@ -128,7 +130,7 @@ def main(argv: list[str] | None = None) -> None:
     cache_dir = ROOT / "data/cache/ceiling"
     runs = {"default": fb_section(P, [])}
     if a.variant:
-        runs[" ".join(a.variant)] = fb_section(P, a.variant)
+        runs[a.variant_label or " ".join(a.variant)] = fb_section(P, a.variant)
     rows = []
     for fb_name, section in runs.items():
         for seed in a.seeds:
@@ -190,6 +192,7 @@ def plot(pooled: pd.DataFrame, contexts: list[str]) -> None:
     fig, axes = plt.subplots(1, len(contexts), figsize=(5.4 * len(contexts), 3.8), squeeze=False)
     for ax, name in zip(axes[0], contexts):
         sub = pooled[pooled.context == name]
+        seeds = ""
         for fb_name in sorted(sub.fb.unique(), key=lambda n: n != "default"):
             dashed = fb_name != "default"
             for method, colour, label in (("ceiling", "#27ae60", "CFB, true Δr (best penalty)"),
@@ -197,8 +200,9 @@ def plot(pooled: pd.DataFrame, contexts: list[str]) -> None:
                 g = sub[(sub.fb == fb_name) & (sub.method == method)].sort_values("update")
                 if g.empty or (dashed and method == "CFB"):
                     continue
-                seeds = g.seeds.iloc[-1]
-                lab = f"{label}" + (f" [{fb_name}]" if dashed else "")
+                seeds = g.seeds.iloc[-1] if not dashed else seeds
+                lab = f"{label}" + (f" [{fb_name}, seed{'s' if ' ' in g.seeds.iloc[-1] else ''} {g.seeds.iloc[-1]}]"
+                                      if dashed else "")
                 ax.plot(g["update"] / 1e3, g["iqm"], "s--" if dashed else "o-", color=colour, label=lab, ms=4,
                         alpha=0.8 if dashed else 1.0)
                 if not dashed:
@@ -207,7 +211,7 @@ def plot(pooled: pd.DataFrame, contexts: list[str]) -> None:
                xlim=(0, 1.1 * sub["update"].max() / 1e3),
                title=f"{name}: seeds {seeds} pooled, 10 rollouts each")
         ax.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=7.5, loc="upper left")
+    axes[0][0].legend(fontsize=7, loc="upper right", framealpha=0.9)
     fig.tight_layout()
     plots.savefig(fig, "ceiling_vs_updates", ROOT / "figures")
 
