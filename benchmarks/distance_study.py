@@ -17,9 +17,9 @@ reference. Per member, with the default profile's settings and library code:
 
 Writes `results/distance_study.csv` (IQM of the seeds' pooled rollouts with 95 % bootstrap CIs, per member
 and method, with the Δr check), `figures/distance_study.{png,pdf}` and the members' mazes
-`figures/distance_contexts.{png,pdf}`.
+`figures/distance_contexts.{png,pdf}`; with `--trajectories`, `figures/distance_trajectories.{png,pdf}`.
 
-    python benchmarks/distance_study.py --seeds 0 1 2 --update 180000
+    python benchmarks/distance_study.py --seeds 0 1 2 --update 180000 [--trajectories]
     python benchmarks/distance_study.py --calibration-only
 """
 
@@ -114,6 +114,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--update", type=int, default=180_000, help="the FB snapshot (model_<update>.pt) of every seed")
     ap.add_argument("--members", nargs="+", default=None, help="a subset of the members (default: all)")
     ap.add_argument("--calibration-only", action="store_true")
+    ap.add_argument("--trajectories", action="store_true",
+                    help="also draw FB's and the true-Δr CFB's episodes in every member (first seed)")
     ap.add_argument("--bootstrap-reps", type=int, default=2000,
                     help="bootstrap resamples per CI (rliable; the stages use evaluation.bootstrap_reps = 50,000, "
                          "about 80 s per CI on this study's CPU: too slow for the study's hundred CIs)")
@@ -178,6 +180,10 @@ def main(argv: list[str] | None = None) -> None:
     common.atomic_write_text(ROOT / "results/distance_study.csv", table.round(3).to_csv(index=False))
     print(table.round(2).to_string(index=False), flush=True)
     plot(table)
+    if a.trajectories:
+        seed = min(models)
+        best = {r["member"]: r["best"] for r in records if r["seed"] == seed}
+        plot_trajectories({n: fam[n] for n in best}, seed, *models[seed], env_cfg, eval_cfg, best)
 
 
 def plot_members(fam: dict[str, envs.Context]) -> None:
@@ -197,6 +203,35 @@ def plot_members(fam: dict[str, envs.Context]) -> None:
     fig.suptitle("distance family: reach top left, the top-left room", fontsize=10)
     fig.tight_layout()
     plots.savefig(fig, "distance_contexts", ROOT / "figures")
+
+
+def plot_trajectories(fam: dict[str, envs.Context], seed: int, model_path: Path, labels, env_cfg, eval_cfg,
+                      best: dict[str, str], episodes: int = 5) -> None:
+    """Where the ball goes in each member: FB, CFB with the true Δr at the seed's best penalty and at 100."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from cfb_lib import fb as fb_lib, plots
+
+    model = fb_lib.load_model(model_path)
+    fig, axes = plt.subplots(1, len(fam), figsize=(2.8 * len(fam), 3.3), squeeze=False)
+    for ax, (name, ctx) in zip(axes[0], fam.items()):
+        plots.draw_maze(ax, ctx, ctx.task, title=f"{name} ({100 * distance(ctx):.1f} cm)")
+        ax.title.set_fontsize(9)
+        for clf, colour, label in ((None, "#2c3e50", "FB"),
+                                   (cfb.DynamicsOracle(ctx, float(best[name])), "#27ae60", "true Δr, best penalty"),
+                                   (cfb.DynamicsOracle(ctx, 100.0), "#8e44ad", "true Δr, penalty 100")):
+            pol = cfb.task_policy(model, labels, ctx.task, env_cfg, clf)
+            out = ev.rollout(pol, ctx, ctx.task, episodes, eval_cfg.eval_seed, env_cfg.reward, env_cfg.dense_margin,
+                             record=True)
+            plots.trajectories(ax, out["obs"][:, :, :2], colour, label)
+        ax.set(xlim=(-0.305, 0.0), ylim=(0.0, 0.305), xticks=[-0.3, -0.15, 0.0], yticks=[0.0, 0.15, 0.3])
+    axes[0][0].legend(fontsize=6.5, loc="lower left")
+    fig.suptitle(f"seed {seed}, {episodes} episodes each (x: where an episode ends)", fontsize=10)
+    fig.tight_layout()
+    plots.savefig(fig, "distance_trajectories", ROOT / "figures")
 
 
 def plot(table: pd.DataFrame) -> None:
@@ -221,7 +256,7 @@ def plot(table: pd.DataFrame) -> None:
     ax.set(xlabel="obstacle–target distance (cm)", ylabel="return (IQM, 95 % CI)", ylim=(0, 1000),
            title=f"reach top left, obstacle moved away (seeds {table.seeds.iloc[0]})")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7.5, loc="lower right")
+    ax.legend(fontsize=7.5, loc="center")
     fig.tight_layout()
     plots.savefig(fig, "distance_study", ROOT / "figures")
 
