@@ -5,7 +5,7 @@
 # make test      : the same set-up, then the test suite (unit tests, notebooks and the smoke pipeline)
 # make repro STAGE=fb@0 : the same set-up, then dvc repro of one stage (and what it needs)
 # make sweep     : the same set-up, then the out-of-date stages side by side on Ray (RAY_ADDRESS joins a cluster)
-# make profile PROFILE=smoke|paper : write params.yaml for a profile (`git checkout params.yaml` = default)
+# make profile PROFILE=smoke|paper|distance|reward_dense04 : write params.yaml for a profile (`git checkout params.yaml` = default)
 PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV := .venv
 # The stamp is named after a hash of environment.lock and pyproject.toml: when their content changes (not
