@@ -132,7 +132,7 @@ cfb:
 td7:                     # offline TD7 oracle (Table 4 = profiles/paper.yaml); reduced widths and steps
   batch_size: 256
   discount: 0.99
-  target_update_every: 25  # hard target copies every 25 updates: 640 over 16k updates (paper: 250 over 1M; docs/td7_study.md)
+  target_update_every: 250 # the paper's: steadier and higher than 25 in every cell that scores at 64k updates (docs/td7_study.md)
   target_policy_noise: 0.2
   noise_clip: 0.5
   policy_freq: 2
@@ -144,9 +144,9 @@ td7:                     # offline TD7 oracle (Table 4 = profiles/paper.yaml); r
   critic_hidden: 128
   actor_hidden: 128
   lr: 0.0003
-  num_steps: 16000
-  log_every: 500
-  eval_every: 2000
-  checkpoint_every: 2000
+  num_steps: 96000       # at least 96k: no scoring curve is flat at 64k (docs/td7_study.md); raising it continues the stored runs
+  log_every: 1000
+  eval_every: 4000
+  checkpoint_every: 8000
   device: auto
-  compile: false         # true: torch.compile the update, 1.2x on one CPU thread after ~1 min of compiling (docs/td7_study.md); the committed oracles are eager
+  compile: true          # torch.compile the update: 1.5x on one AMD EPYC thread after ~1 min of compiling (docs/td7_study.md); shares the eager run's folder

@@ -37,6 +37,19 @@ from cfb_lib import fb as fb_lib  # noqa: E402
 PENALTIES = (0.1, 0.3, 1.0, 3.0, 10.0, 100.0)
 
 
+def study_parser(doc: str) -> argparse.ArgumentParser:
+    """The options the sensitivity studies on the stored FB snapshots share (distance, reward breadth)."""
+    ap = argparse.ArgumentParser(description=doc.split("\n\n")[0])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--update", type=int, default=180_000, help="the FB snapshot (model_<update>.pt) of every seed")
+    ap.add_argument("--calibration-only", action="store_true")
+    ap.add_argument("--bootstrap-reps", type=int, default=2000,
+                    help="bootstrap resamples per CI (rliable; the stages use evaluation.bootstrap_reps = 50,000, "
+                         "about 80 s per CI on this study's CPU: too slow for the study's hundred CIs)")
+    ap.add_argument("--params", default=str(ROOT / "params.yaml"))
+    return ap
+
+
 def snapshots(run_dir: Path) -> dict[int, Path]:
     """update -> model file of the run's snapshots (and its finished model.pt at num_steps)."""
     out = {int(m.group(1)): p for p in run_dir.glob("model_*.pt") if (m := re.fullmatch(r"model_(\d+)\.pt", p.name))}

@@ -25,7 +25,6 @@ and method, with the Δr check), `figures/distance_study.{png,pdf}` and the memb
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 from pathlib import Path
@@ -109,17 +108,10 @@ def delta_r_check(ctx: envs.Context, seed: int, clf, labels: data.Dataset) -> di
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    ap.add_argument("--update", type=int, default=180_000, help="the FB snapshot (model_<update>.pt) of every seed")
+    ap = cvu.study_parser(__doc__)
     ap.add_argument("--members", nargs="+", default=None, help="a subset of the members (default: all)")
-    ap.add_argument("--calibration-only", action="store_true")
     ap.add_argument("--trajectories", action="store_true",
                     help="also draw FB's and the true-Δr CFB's episodes in every member (first seed)")
-    ap.add_argument("--bootstrap-reps", type=int, default=2000,
-                    help="bootstrap resamples per CI (rliable; the stages use evaluation.bootstrap_reps = 50,000, "
-                         "about 80 s per CI on this study's CPU: too slow for the study's hundred CIs)")
-    ap.add_argument("--params", default=str(ROOT / "params.yaml"))
     a = ap.parse_args(argv)
     P = config.load_params(a.params)
     env_cfg, eval_cfg = cvu.setup(P)

@@ -22,7 +22,6 @@ rollouts with 95 % bootstrap CIs).
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 from pathlib import Path
@@ -97,16 +96,9 @@ def train_point(model_path: Path, seed: int, labels, env_cfg, eval_cfg, tasks) -
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    ap.add_argument("--update", type=int, default=180_000, help="the FB snapshot (model_<update>.pt) of every seed")
+    ap = cvu.study_parser(__doc__)
     ap.add_argument("--forms", nargs="+", default=list(FORMS), choices=list(FORMS))
     ap.add_argument("--contexts", nargs="+", default=None, help="test contexts (default: all of params.yaml)")
-    ap.add_argument("--calibration-only", action="store_true")
-    ap.add_argument("--bootstrap-reps", type=int, default=2000,
-                    help="bootstrap resamples per CI (rliable; the stages use evaluation.bootstrap_reps = 50,000, "
-                         "about 80 s per CI on this study's CPU: too slow for the study's hundred CIs)")
-    ap.add_argument("--params", default=str(ROOT / "params.yaml"))
     a = ap.parse_args(argv)
     P = config.load_params(a.params)
     _, eval_cfg = cvu.setup(P)

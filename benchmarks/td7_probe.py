@@ -16,6 +16,7 @@ With `--stage-run`, the oracles of the `td7@<seed>` stage (its config, order, ev
 folders, notebooks/05_td7_oracle.py) are trained one after the other, each up to `--steps` updates or to
 its end when `--steps` is left out. So a seed can be trained in pieces beside other work, and a later
 `dvc repro` of that stage resumes or just loads them. `--out`, `--set` and `--eval-every` do not apply.
+`--only top_middle/reach_top_right` (repeatable) trains only those (context, task) runs of the stage.
 """
 
 from __future__ import annotations
@@ -43,6 +44,8 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a td7 setting to change")
     ap.add_argument("--out", default=None, help="the JSON record (required without --stage-run)")
     ap.add_argument("--stage-run", action="store_true", help="train the td7@<seed> stage's oracles in its folders")
+    ap.add_argument("--only", action="append", default=[], metavar="CONTEXT/TASK",
+                    help="with --stage-run: train only these runs of the stage")
     a = ap.parse_args()
     if not a.stage_run and a.out is None:
         ap.error("--out is required without --stage-run")
@@ -57,7 +60,7 @@ def main() -> None:
     env = config.from_dict(ev.EnvConfig, P["env"], "env")
     evc = config.from_dict(ev.EvalConfig, P["evaluation"], "evaluation")
     if a.stage_run:
-        stage_run(P, env, evc, a.seed, a.steps)
+        stage_run(P, env, evc, a.seed, a.steps, a.only)
         return
     a.steps = 16000 if a.steps is None else a.steps
     a.eval_every = 2000 if a.eval_every is None else a.eval_every
@@ -96,11 +99,17 @@ def main() -> None:
     common.write_json(a.out, record)
 
 
-def stage_run(P: dict, env, evc, seed: int, steps: int | None) -> None:
+def stage_run(P: dict, env, evc, seed: int, steps: int | None, only: list[str] = ()) -> None:
     """Train the oracles of stage td7@<seed> with the notebook's runs, folders and curve evaluation."""
     cfg = config.from_dict(td7_lib.TD7Config, {**P["td7"], "seed": seed}, "td7")
     contexts = envs.load_contexts({"contexts": P["contexts"]})
-    for ctx_name, task in td7_lib.stage_runs(contexts, envs.parse_train_tasks(P["train_tasks"])):
+    runs = td7_lib.stage_runs(contexts, envs.parse_train_tasks(P["train_tasks"]))
+    unknown = sorted(set(only) - {f"{c}/{t}" for c, t in runs})
+    if unknown:
+        raise SystemExit(f"--only {unknown}: not runs of the stage; its runs: {[f'{c}/{t}' for c, t in runs]}")
+    for ctx_name, task in runs:
+        if only and f"{ctx_name}/{task}" not in only:
+            continue
         arrays = td7_lib.labelled_arrays(data.load_dataset(f"data/datasets/{ctx_name}.npz"), task, env)
         run_dir = td7_lib.stage_run_dir(cfg, ctx_name, task, arrays)
         stop = cfg.num_steps if steps is None else min(steps, cfg.num_steps)

@@ -580,6 +580,15 @@ class TD7Agent:
         obs = obs.to(self.device, torch.float32)
         return self.actor(obs, self.fixed_encoder.zs(obs)).clamp(-1.0, 1.0)
 
+    @torch.no_grad()
+    def q_values(self, obs: Tensor, action: Tensor | None = None) -> Tensor:
+        """min(Q1, Q2) of the online critic on the fixed encoder (what the actor is trained on): obs [n, obs_dim],
+        action [n, act_dim] or None for the actor's own action, V(s) = Q(s, π(s)) -> [n]."""
+        obs = obs.to(self.device, torch.float32)
+        zs = self.fixed_encoder.zs(obs)  # [n, zs]
+        a = self.actor(obs, zs) if action is None else action.to(self.device, torch.float32)
+        return self.critic(obs, a, self.fixed_encoder.zsa(zs, a), zs).amin(1)
+
     def update(self, buffer: LAPBuffer) -> Tensor:
         """One TD7 update (the reference's `train`). Returns the detached losses
         [critic, actor, encoder] as one tensor [3] (actor: the latest actor update's loss)."""

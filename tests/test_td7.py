@@ -158,6 +158,11 @@ def test_td7_solves_1d_reach(tmp_path):
     act = agent.act(torch.tensor([[-0.5], [0.5], [-0.9], [0.9]]))[:, 0]
     assert act[0] > 0.15 and act[2] > 0.15, act  # left of the goal: move right
     assert act[1] < -0.15 and act[3] < -0.15, act  # right of the goal: move left
+    obs = torch.tensor([[0.0], [-0.9], [0.9]])
+    v = agent.q_values(obs)  # V(s) = min Q(s, pi(s))
+    assert v.shape == (3,) and v[0] > v[1] + 0.5 and v[0] > v[2] + 0.5, v  # the goal is worth more
+    assert torch.equal(agent.q_values(obs, agent.act(obs)), v)
+    assert agent.q_values(obs[:1], torch.tensor([[1.0]])) < v[0]  # leaving the goal at full speed costs
     rows = list(csv.DictReader(open(tmp_path / "curve.csv")))
     assert [int(r["step"]) for r in rows] == [500, 1000, 1500]
     assert float(rows[-1]["critic_loss"]) < float(rows[0]["critic_loss"]) * 2
