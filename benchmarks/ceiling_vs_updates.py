@@ -106,21 +106,7 @@ def seed_snapshots(P: dict, train, seeds: list[int], update: int) -> dict[int, t
 
 def fb_section(P: dict, sets: list[str]) -> dict:
     """The params.yaml `fb` section with each `KEY=VALUE` applied (dotted keys reach `arch`; YAML values)."""
-    import copy
-
-    import yaml
-
-    out = copy.deepcopy(P["fb"])
-    for kv in sets:
-        key, _, value = kv.partition("=")
-        *path, last = key.split(".")
-        node = out
-        for k in path:
-            node = node[k]
-        if last not in node:
-            raise config.ConfigError(f"--set {kv}: fb has no setting {key!r}")
-        node[last] = yaml.safe_load(value)
-    return out
+    return config.apply_sets(P["fb"], sets, "fb")
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -14,14 +14,12 @@ record: the settings, ms per update (evaluations excluded), the evaluations and 
 from __future__ import annotations
 
 import argparse
-import copy
 import csv
 import tempfile
 import time
 
 import numpy as np
 import torch
-import yaml
 
 from cfb_lib import cfb, common, config, data, envs, evaluation as ev
 from cfb_lib import fb as fb_lib
@@ -60,14 +58,7 @@ def main() -> None:
                 print(rows[-1], flush=True)
         common.write_json(a.out, {"constant_actions": rows, "episodes": evc.curve_rollouts})
         return
-    fb_section = copy.deepcopy(P["fb"])
-    for kv in a.set:
-        key, _, value = kv.partition("=")
-        *path, last = key.split(".")
-        node = fb_section
-        for k in path:
-            node = node[k]
-        node[last] = yaml.safe_load(value)
+    fb_section = config.apply_sets(P["fb"], a.set, "fb")
     env = config.from_dict(ev.EnvConfig, P["env"], "env")
     evc = config.from_dict(ev.EvalConfig, P["evaluation"], "evaluation")
     train = data.load_dataset("data/datasets/train.npz")

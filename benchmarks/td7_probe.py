@@ -27,7 +27,6 @@ import time
 
 import numpy as np
 import torch
-import yaml
 
 from cfb_lib import common, config, data, envs, evaluation as ev
 from cfb_lib import td7 as td7_lib
@@ -53,10 +52,7 @@ def main() -> None:
         ap.error("--stage-run trains the stage's own config: --set, --out and --eval-every do not apply")
     torch.set_num_threads(a.threads)
     P = config.fill(env=None, td7=None, evaluation=None, contexts=None, train_tasks=None)
-    section = dict(P["td7"])
-    for kv in a.set:
-        key, _, value = kv.partition("=")
-        section[key] = yaml.safe_load(value)
+    section = config.apply_sets(P["td7"], a.set, "td7")
     env = config.from_dict(ev.EnvConfig, P["env"], "env")
     evc = config.from_dict(ev.EvalConfig, P["evaluation"], "evaluation")
     if a.stage_run:

@@ -32,7 +32,6 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 import torch
-import yaml
 from scipy.spatial import cKDTree
 
 from cfb_lib import common, config, data, envs, evaluation as ev, planner, plots
@@ -95,10 +94,7 @@ def main() -> None:
     torch.set_num_threads(a.threads)
     params = config.load_params(a.params)
     P = {k: config.section(params, k) for k in ("env", "td7", "evaluation", "contexts")}
-    section = dict(P["td7"])
-    for kv in a.set:
-        key, _, value = kv.partition("=")
-        section[key] = yaml.safe_load(value)
+    section = config.apply_sets(P["td7"], a.set, "td7")
     label = a.label or ("default" if not a.set else "_".join(kv.replace("=", "") for kv in a.set))
     section["num_steps"] = max(int(section["num_steps"]), a.steps)
     cfg = config.from_dict(td7_lib.TD7Config, {**section, "seed": a.seed}, "td7")
@@ -186,10 +182,7 @@ def main() -> None:
     plots.trajectories(axes[0], own_xy, "#e67e22", "TD7")
     axes[0].legend(loc="lower left", fontsize=7)
     fig.colorbar(im, ax=axes[0], fraction=0.046, pad=0.03)
-    counts_grid = np.zeros((int(round(2 * envs.JOINT_RANGE / 0.02)),) * 2)
-    iy, ix = envs.cells_of(pos, 0.02)
-    np.add.at(counts_grid, (iy, ix), 1)
-    plots.heatmap(axes[1], counts_grid, 0.02)
+    plots.heatmap(axes[1], data.occupancy(pos, 0.02), 0.02)
     plots.draw_maze(axes[1], ctx, task, title=f"data (log counts); {100 * record['data_share_on_path']:.1f} % "
                     f"within {100 * a.radius:.0f} cm of the path")
     plots.trajectories(axes[1], obs[..., :2], "white")

@@ -165,22 +165,40 @@ def load_params(path: str | os.PathLike | None = None) -> dict:
     return params
 
 
-def merge(base: dict, overlay: dict, where: str = "") -> dict:
-    """Recursive dict merge: `overlay` wins; a key absent from `base` is an error (catches typos in profiles),
-    except a new context under `contexts` (a profile may add contexts, as profiles/distance.yaml does)."""
+def merge(base: dict, overlay: dict, where: str = "", source: str = "profile key") -> dict:
+    """Recursive dict merge: `overlay` wins; a key absent from `base` is an error (catches typos in profiles;
+    `source` names the overlay in the message), except a new context under `contexts` (a profile may add
+    contexts, as profiles/distance.yaml does)."""
     out = copy.deepcopy(base)
     for k, v in overlay.items():
         key = f"{where}.{k}" if where else k
         if k not in out and where != "contexts":
-            raise ConfigError(f"profile key {key} does not exist in params.yaml")
+            raise ConfigError(f"{source} {key} does not exist in params.yaml")
         if k not in out:
             out[k] = copy.deepcopy(v)
             continue
         if isinstance(v, dict) and isinstance(out[k], dict) and v:
-            out[k] = merge(out[k], v, key)
+            out[k] = merge(out[k], v, key, source)
         else:
             out[k] = copy.deepcopy(v)
     return out
+
+
+def apply_sets(section_dict: dict, sets: list[str], name: str) -> dict:
+    """A params.yaml section with command-line `KEY=VALUE` changes applied (a study's `--set`): dotted keys
+    reach nested sections (`arch.b_hidden_dim=256`), values are read as YAML, and a key the section lacks is
+    a ConfigError naming it."""
+    overlay: dict = {}
+    for kv in sets:
+        key, eq, value = kv.partition("=")
+        if not eq or not key:
+            raise ConfigError(f"--set {kv!r}: expected KEY=VALUE")
+        *path, last = key.split(".")
+        node = overlay
+        for k in path:
+            node = node.setdefault(k, {})
+        node[last] = yaml.safe_load(value)
+    return merge(section_dict, overlay, name, source="--set key")
 
 
 def section(params: dict, name: str) -> dict:

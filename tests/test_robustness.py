@@ -142,6 +142,19 @@ def test_a_profile_may_add_contexts_but_no_other_key():
     assert "unknown key 'obstcles'" in check_error(p)
 
 
+def test_command_line_sets_change_a_section_and_name_an_unknown_key():
+    fb = params()["fb"]
+    out = config.apply_sets(fb, ["arch.b_hidden_dim=256", "lr=1e-4", "target_heads=min"], "fb")
+    assert out["arch"]["b_hidden_dim"] == 256 and out["arch"]["f_hidden_dim"] == fb["arch"]["f_hidden_dim"]
+    assert out["lr"] == "1e-4" and out["target_heads"] == "min"  # YAML values, as in params.yaml
+    assert fb["arch"]["b_hidden_dim"] != 256  # the section itself is left alone
+    assert config.apply_sets(fb, [], "fb") == fb
+    with pytest.raises(config.ConfigError, match="--set key fb.arch.b_hiden does not exist"):
+        config.apply_sets(fb, ["arch.b_hiden=3"], "fb")
+    with pytest.raises(config.ConfigError, match="expected KEY=VALUE"):
+        config.apply_sets(fb, ["lr"], "fb")
+
+
 def test_exponent_floats_that_yaml_reads_as_strings_are_numbers():
     p = config.merge(params(), yaml.safe_load("fb: {lr_b: 1e-6, lr: 3E-4}"))
     assert p["fb"]["lr_b"] == "1e-6"  # PyYAML (YAML 1.1) leaves these as strings
