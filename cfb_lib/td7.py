@@ -49,6 +49,7 @@ import csv
 import dataclasses
 import io
 import math
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
@@ -66,7 +67,10 @@ from cfb_lib.common import (EXTENDABLE_KEYS, atomic_write_text, check_not_longer
 from cfb_lib.config import from_dict, to_dict
 
 _FORMAT = "cfb_lib.td7/1"
-_AGENT_FORMAT = "cfb_lib.td7.agent/1"
+_AGENT_FORMAT = "cfb_lib.td7.agent/2"
+_AGENT_FORMATS = {"cfb_lib.td7.agent/1": None, _AGENT_FORMAT: ("fixed_encoder", "actor", "critic")}
+"""agent-file format -> the networks it holds (None: all of `_NETS`). Version 2 keeps only what `act` and
+`q_values` read, 1.1 of 2.5 MB at the default size; the other networks are set from those on loading."""
 _KEYS = ("observation", "action", "reward", "next_observation")
 LOSS_NAMES = ("critic_loss", "actor_loss", "encoder_loss")
 """Loss columns of `curve.csv`, in order."""
@@ -706,15 +710,16 @@ def oracle_key(run_dir: str | Path) -> str:
 
 
 def save_agent(agent: TD7Agent, path: str | Path, key: str | None = None) -> Path:
-    """Save the networks (no optimisers) and the config as a plain dict, atomically. `key` (`oracle_key`)
-    lets a later stage reuse the file (`agent_key`)."""
+    """Save the networks that act and value (fixed encoder, actor, critic; no optimisers, no target copies)
+    and the config as a plain dict, atomically. `key` (`oracle_key`) lets a later stage reuse the file
+    (`agent_key`). What it loads into acts and values as the saved agent; it is not a training state."""
     state = {
         "format": _AGENT_FORMAT,
         "config": _config_dict(agent.cfg),
         "obs_dim": agent.obs_dim,
         "act_dim": agent.act_dim,
         "step": agent.step,
-        "nets": {k: getattr(agent, k).state_dict() for k in _NETS},
+        "nets": {k: getattr(agent, k).state_dict() for k in _AGENT_FORMATS[_AGENT_FORMAT]},
     }
     if key is not None:
         state["key"] = key
@@ -727,18 +732,22 @@ def agent_key(path: str | Path) -> str | None:
         state = load_checkpoint(path)
     except (OSError, ValueError, RuntimeError):
         return None
-    return state.get("key") if state.get("format") == _AGENT_FORMAT else None
+    return state.get("key") if state.get("format") in _AGENT_FORMATS else None
 
 
 def load_agent(path: str | Path, device: str | torch.device | None = None) -> TD7Agent:
     """Load a `save_agent` file (weights_only) onto `device` (default: the config's device rule)."""
     state = load_checkpoint(path)
-    if state.get("format") != _AGENT_FORMAT:
+    if state.get("format") not in _AGENT_FORMATS:
         raise ValueError(f"{path}: not a TD7 agent file (format {state.get('format')!r})")
     cfg = from_dict(TD7Config, state["config"], f"{path}: config")
     agent = TD7Agent(cfg, int(state["obs_dim"]), int(state["act_dim"]), device=device)
+    nets = state["nets"]
+    # version 2: the current encoder and the target copies are set from the saved networks
+    source = {"encoder": "fixed_encoder", "fixed_encoder_target": "fixed_encoder", "actor_target": "actor",
+              "critic_target": "critic"}
     for k in _NETS:
-        getattr(agent, k).load_state_dict(state["nets"][k])
+        getattr(agent, k).load_state_dict(nets[k] if k in nets else nets[source[k]])
     agent.step = int(state["step"])
     return agent
 
@@ -833,14 +842,26 @@ def train(cfg: TD7Config, data: dict[str, np.ndarray], out_dir: str | Path, *,
     data: 'observation' [N, obs_dim] float32, 'action' [N, act_dim] in [-1, 1], 'reward' [N],
     'next_observation' [N, obs_dim], optional 'not_done' [N] (default 1: time-limit-only episodes).
     Writes `out_dir/curve.csv` (step, losses, and the columns of `eval_fn(agent, step)`, called every
-    `eval_every` updates and at the end) and `out_dir/checkpoint.pt` (every `checkpoint_every` updates,
-    at the end and at `stop_after`). `stop_after=k` stops once k updates in total are done (to test
-    resumption). A NaN / inf loss raises FloatingPointError naming the first bad update and loss. The
-    checkpoint records the `data_fingerprint` of `data`; one made on other data is refused, never resumed.
+    `eval_every` updates and at the end), `out_dir/checkpoint.pt` (every `checkpoint_every` updates,
+    at the end and at `stop_after`) and, once `num_steps` are done, the finished oracle `out_dir/model.pt`
+    (`save_agent`, keyed with `oracle_key(out_dir)`). `stop_after=k` stops once k updates in total are done
+    (to test resumption). A NaN / inf loss raises FloatingPointError naming the first bad update and loss.
+    The checkpoint records the `data_fingerprint` of `data`; one made on other data is refused, never resumed.
+
+    Without a checkpoint, a `model.pt` of this folder's key with `num_steps` updates is loaded and returned
+    untrained: the artifact store keeps only the finished model and curve of an oracle (its training state
+    is 5x larger and left out, `.dvcignore`), so a restored oracle is reused; raising `num_steps` then
+    trains afresh, since there is no state to continue (on the machine that trained it, the checkpoint
+    continues it).
     """
     out_dir = Path(out_dir)
     ckpt_path, curve_path = out_dir / "checkpoint.pt", out_dir / "curve.csv"
+    model_path = out_dir / "model.pt"
     device = get_device(cfg.device)
+    if not ckpt_path.exists():
+        done = finished_oracle(cfg, out_dir, device)
+        if done is not None:
+            return done
     buffer = LAPBuffer(data, device, cfg.alpha, cfg.min_priority)
     agent = TD7Agent(cfg, buffer.obs_dim, buffer.act_dim, device=device)
     fingerprint = {"n": buffer.n, "obs_dim": buffer.obs_dim, "act_dim": buffer.act_dim,
@@ -905,4 +926,28 @@ def train(cfg: TD7Config, data: dict[str, np.ndarray], out_dir: str | Path, *,
     _raise_if_bad(bad_step)
     if curve:
         _write_curve(curve_path, curve)
+    if agent.step == cfg.num_steps:
+        save_agent(agent, model_path, key=oracle_key(out_dir))
+    return agent
+
+
+def finished_oracle(cfg: TD7Config, out_dir: str | Path, device: str | torch.device | None = None
+                    ) -> TD7Agent | None:
+    """The finished oracle `out_dir/model.pt` when it was written for this folder (the folder part of its
+    `oracle_key`: settings and data) with this config and `cfg.num_steps` updates; None otherwise.
+
+    One trained under other training code (the key's digest part) is still taken, with a warning, as FB
+    continues its checkpoints: an oracle costs about half an hour of CPU, and whether a code change matters
+    is for the user to judge from the warning (the td7 stage's metrics list such oracles)."""
+    out_dir = Path(out_dir)
+    path = out_dir / "model.pt"
+    key, now = agent_key(path), oracle_key(out_dir)
+    if key is None or key.split("/")[0] != now.split("/")[0]:
+        return None
+    agent = load_agent(path, device=device)
+    if agent.step != cfg.num_steps or _config_diff(_config_dict(agent.cfg), _config_dict(cfg)):
+        return None
+    if key != now:
+        warnings.warn(f"{path}: reusing an oracle trained under other training code (digest "
+                      f"{key.split('/')[-1]}, now {now.split('/')[-1]}); delete the file to retrain it")
     return agent

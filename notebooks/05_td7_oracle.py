@@ -60,7 +60,7 @@ MODELS.mkdir(parents=True, exist_ok=True)
 wanted = {f"{c}_{t}.pt" for c, t in RUNS} | {f"{c}_{t}_curve.csv" for c, t in RUNS}
 for stale in sorted(p for p in MODELS.iterdir() if p.name not in wanted):  # a context removed from params.yaml
     stale.unlink()
-records, curves, seconds, reused = [], [], {}, []
+records, curves, seconds, reused, other_code = [], [], {}, [], {}
 for ctx_name, task in RUNS:
     arrays = td7_lib.labelled_arrays(data.load_dataset(f"data/datasets/{ctx_name}.npz"), task, ENV)
     eval_fn = td7_lib.curve_eval(CONTEXTS[ctx_name], task, ENV, EVAL)
@@ -74,8 +74,12 @@ for ctx_name, task in RUNS:
         agent = td7_lib.load_agent(model)
         reused.append(f"{ctx_name}/{task}")
     else:
+        # trains, continues a checkpoint, or loads the folder's finished model.pt (what the store keeps)
         agent = td7_lib.train(CFG, arrays, run_dir, eval_fn=eval_fn, progress=progress)
-        td7_lib.save_agent(agent, model, key=key)
+        trained_under = td7_lib.agent_key(run_dir / "model.pt") or key
+        if trained_under != key:  # a stored oracle of other training code: kept under its own key, so the
+            other_code[f"{ctx_name}/{task}"] = trained_under.split("/")[-1]  # warning shows on each run
+        td7_lib.save_agent(agent, model, key=trained_under)
         common.atomic_write_text(curve_file, (run_dir / "curve.csv").read_text())
         seconds[f"{ctx_name}/{task}"] = round(time.perf_counter() - t0, 1)
     curve = pd.read_csv(curve_file).assign(context=ctx_name, task=task)
@@ -119,4 +123,5 @@ common.write_json(f"metrics/td7/seed{seed}.json", {"seed": seed, "num_steps": CF
 # wall times go to a file of their own, outside metrics/td7/ (a dependency of the results stage): an identical
 # re-run of TD7 then leaves the results stage up to date
 common.write_json(f"metrics/td7_seconds_seed{seed}.json", {"seed": seed, "train_seconds_this_call": seconds,
-                                                          "reused": reused})
+                                                          "reused": reused,
+                                                          "trained_under_other_code": other_code})

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import shutil
 import subprocess
 import sys
@@ -119,3 +120,24 @@ def test_verify_names_a_missing_object_and_a_stale_declaration(tmp_path):
             obj.unlink()
     problems, _ = store.verify(repo)
     assert "(x.txt)" in problems[0]
+
+
+def test_the_store_keeps_a_td7_oracle_model_but_an_fb_runs_training_state(tmp_path):
+    """A finished TD7 oracle is stored as model.pt and curve.csv (its checkpoint.pt stays local, .dvcignore);
+    an FB run that continues across sittings is stored with its checkpoint.pt."""
+    repo = _project_like_repo(tmp_path / "repo")
+    runs = {"td7_top_left_reach_top_left_seed0_0123456789": {"checkpoint.pt", "model.pt", "curve.csv"},
+            "fb_seed0_0123456789": {"checkpoint.pt", "model_60000.pt", "curve.csv"}}
+    for run, files in runs.items():
+        folder = repo / "data" / "checkpoints" / run
+        folder.mkdir(parents=True)
+        for f in files:
+            (folder / f).write_text(f"{run}/{f}")
+        subprocess.run([sys.executable, "-m", "dvc", "add", "-q", f"data/checkpoints/{run}"], cwd=repo, check=True)
+    listing = {}
+    for run in runs:
+        md5 = yaml.safe_load((repo / "data" / "checkpoints" / f"{run}.dvc").read_text())["outs"][0]["md5"]
+        entries = json.loads((repo / ".dvc" / "cache" / "files" / "md5" / md5[:2] / md5[2:]).read_text())
+        listing[run] = {e["relpath"] for e in entries}
+    assert listing["td7_top_left_reach_top_left_seed0_0123456789"] == {"model.pt", "curve.csv"}
+    assert listing["fb_seed0_0123456789"] == {"checkpoint.pt", "model_60000.pt", "curve.csv"}

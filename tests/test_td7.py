@@ -406,10 +406,16 @@ def test_save_load_round_trip(tmp_path):
     td7.save_agent(agent, tmp_path / "agent.pt")
     loaded = td7.load_agent(tmp_path / "agent.pt", device="cpu")
     assert loaded.cfg == cfg and loaded.step == 12
-    a, b = agent.tensors(), loaded.tensors()
-    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    # the networks that act and value are saved; the rest (current encoder, target copies) are set from them
+    for k in ("fixed_encoder", "actor", "critic"):
+        a, b = getattr(agent, k).state_dict(), getattr(loaded, k).state_dict()
+        assert a.keys() == b.keys() and all(torch.equal(a[n], b[n]) for n in a), k
+    assert set(td7.load_checkpoint(tmp_path / "agent.pt")["nets"]) == {"fixed_encoder", "actor", "critic"}
     obs = torch.randn(5, 4)
     assert torch.equal(agent.act(obs), loaded.act(obs))
+    assert torch.equal(agent.q_values(obs), loaded.q_values(obs))
+    act = torch.rand(5, 2) * 2 - 1
+    assert torch.equal(agent.q_values(obs, act), loaded.q_values(obs, act))
     out = td7.make_policy(loaded)(obs.numpy())
     assert out.shape == (5, 2) and out.dtype == np.float32
     np.testing.assert_array_equal(out, agent.act(obs).numpy())
@@ -478,6 +484,48 @@ def test_raising_num_steps_continues_a_finished_run(tmp_path):
     assert all(torch.equal(a[k], b[k]) for k in a), [k for k in a if not torch.equal(a[k], b[k])]
     with pytest.raises(ValueError, match="holds 30 updates, more than num_steps = 20"):
         td7.train(tiny_cfg(num_steps=20, **kw), data, tmp_path / "b", progress=False)
+
+
+def test_a_stored_finished_oracle_is_reused_without_its_checkpoint(tmp_path, monkeypatch):
+    """The store keeps an oracle's model.pt and curve.csv, not checkpoint.pt: a restored folder is loaded,
+    not retrained; a model of another folder, config or length is not taken."""
+    data = random_data()
+    kw = dict(checkpoint_every=10, target_update_every=7, log_every=5, eval_every=10)
+    run = tmp_path / "td7_run"
+    trained = td7.train(tiny_cfg(num_steps=20, **kw), data, run, progress=False)
+    assert td7.agent_key(run / "model.pt") == td7.oracle_key(run)
+    (run / "checkpoint.pt").unlink()
+    curve = (run / "curve.csv").read_text()
+
+    def no_update(self, buffer):
+        raise AssertionError("a finished, stored oracle was retrained")
+
+    with monkeypatch.context() as m:
+        m.setattr(td7.TD7Agent, "update", no_update)
+        reused = td7.train(tiny_cfg(num_steps=20, **kw), data, run, progress=False)
+        obs = torch.randn(7, 4)
+        assert reused.step == 20 and torch.equal(trained.act(obs), reused.act(obs))
+        assert torch.equal(trained.q_values(obs), reused.q_values(obs))
+        assert (run / "curve.csv").read_text() == curve
+        # another config, the same folder: not this oracle
+        assert td7.finished_oracle(tiny_cfg(num_steps=20, **{**kw, "bc_lambda": 0.5}), run) is None
+        # the same file in another folder (other settings or data): its key does not match
+        other = tmp_path / "td7_other"
+        other.mkdir()
+        (other / "model.pt").write_bytes((run / "model.pt").read_bytes())
+        assert td7.finished_oracle(tiny_cfg(num_steps=20, **kw), other) is None
+        with pytest.raises(AssertionError, match="retrained"):
+            td7.train(tiny_cfg(num_steps=20, **kw), data, other, progress=False)
+        # trained under other training code: still taken, never silently
+        m.setattr(td7.common, "code_digest", lambda entries: "0123456789abcdef")
+        with pytest.warns(UserWarning, match="other training code"):
+            assert td7.finished_oracle(tiny_cfg(num_steps=20, **kw), run).step == 20
+    # Raising num_steps without the training state trains afresh, as a straight run of that length.
+    longer = td7.train(tiny_cfg(num_steps=30, **kw), data, run, progress=False)
+    straight = td7.train(tiny_cfg(num_steps=30, **kw), data, tmp_path / "straight", progress=False)
+    a, b = straight.tensors(), longer.tensors()
+    assert longer.step == 30 and all(torch.equal(a[k], b[k]) for k in a)
+    assert td7.load_agent(run / "model.pt").step == 30
 
 
 def test_nonfinite_loss_names_step(tmp_path, monkeypatch):
