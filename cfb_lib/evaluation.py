@@ -174,6 +174,21 @@ def flat_from(steps: Sequence[int], returns: Sequence[float], scale: float, tol:
     return int(t[i])
 
 
+def window_change(steps: Sequence[int], returns: Sequence[float], end: int, window: int) -> tuple[float, int]:
+    """(change, n): the mean return of the evaluations in (end - window/2, end] minus the mean of those in
+    (end - window, end - window/2], and the fewer of the two halves' evaluation counts. A curve is flat over
+    its last `window` updates when |change| is small against its scale (FB's plateau test, 100k updates).
+    NaN when a half holds no evaluation."""
+    t = np.asarray(steps, dtype=float)
+    r = np.asarray(returns, dtype=float)
+    if t.shape != r.shape or t.ndim != 1 or window <= 0:
+        raise ValueError("window_change: steps and returns must be 1-D and of equal length, window > 0")
+    mid = end - window / 2
+    last, prev = r[(t > mid) & (t <= end)], r[(t > end - window) & (t <= mid)]
+    n = min(len(last), len(prev))
+    return (float(last.mean() - prev.mean()) if n else float("nan")), n
+
+
 def evaluate_tasks(policy_for: Callable[[str], Policy], context: str | envs.Context, tasks: Sequence[str],
                    episodes: int, seed: int, env_cfg: EnvConfig) -> dict[str, np.ndarray]:
     """Per-episode returns {task: [episodes]} of the policy `policy_for(task)` on each task in `context`."""

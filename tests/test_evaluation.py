@@ -128,6 +128,19 @@ def test_value_map_ascent_finds_out_a_myopic_map():
         ev.true_values("train", "reach_top_left", region="walls")
 
 
+def test_window_change_hand_computed():
+    steps = [10, 20, 30, 40, 50, 60]
+    rets = [0, 100, 200, 300, 500, 700]
+    # window 40 ending at 60: (40, 60] = {500, 700} -> 600; (20, 40] = {200, 300} -> 250
+    assert ev.window_change(steps, rets, 60, 40) == (350.0, 2)
+    # window 20 ending at 40: (30, 40] = {300}; (20, 30] = {200}
+    assert ev.window_change(steps, rets, 40, 20) == (100.0, 1)
+    change, n = ev.window_change(steps, rets, 200, 20)  # nothing in either half
+    assert np.isnan(change) and n == 0
+    with pytest.raises(ValueError, match="window > 0"):
+        ev.window_change(steps, rets, 60, 0)
+
+
 def test_flat_from_hand_computed():
     steps = [4, 8, 12, 16, 20, 24, 28, 32]
     rising = [0, 100, 200, 300, 400, 500, 600, 700]  # quarter means differ by 200 (scale 1000: 0.2) from T = 28
