@@ -13,6 +13,7 @@ FB run with other settings (a capacity trial), dashed.
 
     python benchmarks/ceiling_vs_updates.py --seeds 0 --contexts top_left
     python benchmarks/ceiling_vs_updates.py --seeds 0 1 2 --contexts top_left top_middle middle_right
+    python benchmarks/ceiling_vs_updates.py --seeds 0 1 2 --contexts top_middle --updates 240000 300000
     python benchmarks/ceiling_vs_updates.py --seeds 0 1 --variant arch.b_hidden_dim=256 arch.f_hidden_dim=256 \
         --variant-label "B, F width 256"
 """
@@ -114,12 +115,16 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
     ap.add_argument("--contexts", nargs="+", default=["top_left"])
     ap.add_argument("--penalties", type=float, nargs="+", default=list(PENALTIES))
+    ap.add_argument("--updates", type=int, nargs="+", default=None,
+                    help="only these snapshots (default: every stored one); e.g. the far-task contexts at the last two")
     ap.add_argument("--variant", nargs="+", default=[], metavar="KEY=VALUE",
                     help="also evaluate the FB run with these fb settings changed (its stage-run folder, "
                          "as benchmarks/fb_probe.py --stage-run trains it), drawn dashed beside the default")
     ap.add_argument("--bootstrap-reps", type=int, default=2000,
                     help="bootstrap resamples per CI of the pooled table (rliable; the stages use 50,000)")
     ap.add_argument("--variant-label", default=None, help="the variant's name in the figure (default: its settings)")
+    ap.add_argument("--name", default="ceiling_vs_updates",
+                    help="the outputs' stem: results/<name>.csv, results/<name>_pooled.csv, figures/<name>.png")
     ap.add_argument("--params", default=str(ROOT / "params.yaml"))
     a = ap.parse_args(argv)
     P = config.load_params(a.params)
@@ -135,7 +140,7 @@ def main(argv: list[str] | None = None) -> None:
         for seed in a.seeds:
             cfg = config.from_dict(fb_lib.FBConfig, {**section, "seed": seed}, "fb")
             run_dir = ROOT / fb_lib.stage_run_dir(cfg, train.arrays())
-            snaps = snapshots(run_dir)
+            snaps = {u: p for u, p in snapshots(run_dir).items() if a.updates is None or u in a.updates}
             if not snaps:
                 print(f"{fb_name}, seed {seed}: no snapshots in {run_dir.relative_to(ROOT)} (fb.snapshot_every)")
             labels = cfb.inference_labels(train, cfg.inference_labels, seed)
@@ -155,10 +160,10 @@ def main(argv: list[str] | None = None) -> None:
     if not rows:
         return
     table = pd.DataFrame([{k: v for k, v in r.items() if k != "returns"} for r in rows])
-    common.atomic_write_text(ROOT / "results/ceiling_vs_updates.csv", table.round(2).to_csv(index=False))
+    common.atomic_write_text(ROOT / f"results/{a.name}.csv", table.round(2).to_csv(index=False))
     pooled = pooled_table(rows, a.bootstrap_reps, eval_cfg.bootstrap_seed)
-    common.atomic_write_text(ROOT / "results/ceiling_vs_updates_pooled.csv", pooled.round(1).to_csv(index=False))
-    plot(pooled, a.contexts)
+    common.atomic_write_text(ROOT / f"results/{a.name}_pooled.csv", pooled.round(1).to_csv(index=False))
+    plot(pooled, a.contexts, a.name)
 
 
 def pooled_table(rows: list[dict], reps: int, seed: int) -> pd.DataFrame:
@@ -178,7 +183,7 @@ def pooled_table(rows: list[dict], reps: int, seed: int) -> pd.DataFrame:
     return pd.DataFrame(out).sort_values(["fb", "context", "method", "update"]).reset_index(drop=True)
 
 
-def plot(pooled: pd.DataFrame, contexts: list[str]) -> None:
+def plot(pooled: pd.DataFrame, contexts: list[str], stem: str = "ceiling_vs_updates") -> None:
     """IQM of the seeds' pooled rollouts against updates, with the 95 % bootstrap CI as a band; a variant
     FB run (if any) dashed, without bands."""
     import matplotlib
@@ -212,7 +217,7 @@ def plot(pooled: pd.DataFrame, contexts: list[str]) -> None:
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=7, loc="upper right", framealpha=0.9)
     fig.tight_layout()
-    plots.savefig(fig, "ceiling_vs_updates", ROOT / "figures")
+    plots.savefig(fig, stem, ROOT / "figures")
 
 
 if __name__ == "__main__":
