@@ -1,6 +1,5 @@
 # Stages whose outputs dvc.lock records but no store holds: they were made on 2026-12-15 (Intel Xeon),
 # before the store existed, and that machine's DVC cache is gone. Each entry goes once its stage is re-run
 # and stored (`python -m cfb_lib.store verify` fails on an entry whose outputs are all stored).
-fb@2: FB model of the 60k-update run; to be re-trained to 300k updates on this run's datasets
 td7@1: 16k-update oracles of the previous datasets; to be re-trained to convergence
 td7@2: 16k-update oracles of the previous datasets; to be re-trained to convergence
