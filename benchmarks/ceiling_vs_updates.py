@@ -213,7 +213,7 @@ def plot(pooled: pd.DataFrame, contexts: list[str], stem: str = "ceiling_vs_upda
                     ax.fill_between(g["update"] / 1e3, g["ci_low"], g["ci_high"], color=colour, alpha=0.12)
         ax.set(xlabel="FB updates (thousands)", ylabel="return (IQM, 95 % CI)", ylim=(0, 1000),
                xlim=(0, 1.1 * sub["update"].max() / 1e3),
-               title=f"{name}: seeds {seeds} pooled, 10 rollouts each")
+               title=f"{name}: " + (f"seeds {seeds} pooled" if " " in seeds else f"seed {seeds}") + ", 10 rollouts each")
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=7, loc="upper right", framealpha=0.9)
     fig.tight_layout()
