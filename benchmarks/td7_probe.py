@@ -110,7 +110,8 @@ def stage_run(P: dict, env, evc, seed: int, steps: int | None, only: list[str] =
         run_dir = td7_lib.stage_run_dir(cfg, ctx_name, task, arrays)
         stop = cfg.num_steps if steps is None else min(steps, cfg.num_steps)
         t0 = time.perf_counter()
-        td7_lib.train(cfg, arrays, run_dir, eval_fn=td7_lib.curve_eval(contexts[ctx_name], task, env, evc),
+        eval_fn = ev.curve_eval(td7_lib.make_policy, contexts[ctx_name], task, env, evc)
+        td7_lib.train(cfg, arrays, run_dir, eval_fn=eval_fn,
                       progress=False, stop_after=stop)
         print(f"{ctx_name}/{task}: {stop} of {cfg.num_steps} updates in {run_dir} "
               f"({(time.perf_counter() - t0) / 60:.1f} min this call)", flush=True)

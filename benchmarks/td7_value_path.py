@@ -113,7 +113,8 @@ def main() -> None:
     print(f"{a.context}/{task} seed {a.seed} [{label}] in {run_dir}", flush=True)
 
     t0 = time.perf_counter()
-    agent = td7_lib.train(cfg, arrays, run_dir, eval_fn=td7_lib.curve_eval(ctx, task, env, evc), progress=True,
+    agent = td7_lib.train(cfg, arrays, run_dir, eval_fn=ev.curve_eval(td7_lib.make_policy, ctx, task, env, evc),
+                          progress=True,
                           stop_after=a.steps)
     train_seconds = time.perf_counter() - t0
     final = ev.evaluate(td7_lib.make_policy(agent), ctx, task, evc.rollouts, evc.eval_seed, env.reward,

@@ -13,6 +13,7 @@ import io
 import json
 import os
 import platform
+import shutil
 import tempfile
 from pathlib import Path
 from typing import Any, Callable, Iterable
@@ -215,6 +216,11 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
     return _atomic(path, w)
 
 
+def atomic_copy(src: str | os.PathLike, dst: str | os.PathLike) -> Path:
+    """Copy the file `src` to `dst` atomically, byte for byte (so DVC stores the two as one object)."""
+    return _atomic(dst, lambda tmp: shutil.copyfile(src, tmp))
+
+
 def _jsonable(obj: Any) -> Any:
     if isinstance(obj, dict):
         return {str(k): _jsonable(v) for k, v in obj.items()}
@@ -308,7 +314,6 @@ def copy_worktree(src: str | os.PathLike, dst: str | os.PathLike, venv: str | os
     """Copy the tracked and untracked-not-ignored files of the git checkout `src` into `dst`, make it a fresh
     git repository and link `venv` there as `.venv`: a clone as a user has it after `make setup` (tests and
     benchmarks run the pipeline in such a copy, leaving the checkout's outputs alone)."""
-    import shutil
     import subprocess
 
     src, dst = Path(src), Path(dst)

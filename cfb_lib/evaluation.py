@@ -9,7 +9,7 @@ with a 95 % stratified bootstrap confidence interval, with fixed reps and random
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -82,6 +82,21 @@ def evaluate(policy: Policy, context: str | envs.Context, task: str, episodes: i
              reward: str = "dense", margin: float = envs.DEFAULT_DENSE_MARGIN) -> np.ndarray:
     """Per-episode returns [episodes] of `policy` on (context, task)."""
     return rollout(policy, context, task, episodes, seed, reward, margin)["returns"]
+
+
+def curve_eval(policy_of: Callable[[Any], Policy], context: str | envs.Context, task: str,
+               env_cfg: "EnvConfig", eval_cfg: "EvalConfig") -> Callable[[Any, int], dict]:
+    """A learning-curve evaluation for a trainer's `eval_fn(agent, step)`: the mean return of
+    `policy_of(agent)` over `curve_rollouts` episodes on the curve spawns (seed `eval_seed` + 1,000,000, apart
+    from the final evaluation's). It lives here, not beside the trainer, so that the trainer's code digest
+    (what keys a stored oracle) does not cover the evaluation code."""
+
+    def eval_fn(agent: Any, step: int) -> dict:
+        r = evaluate(policy_of(agent), context, task, eval_cfg.curve_rollouts, eval_cfg.eval_seed + 1_000_000,
+                     env_cfg.reward, env_cfg.dense_margin)
+        return {"return": float(np.mean(r))}
+
+    return eval_fn
 
 
 def return_records(method: str, context: str, task: str, seed: int, returns: Sequence[float]) -> list[dict]:

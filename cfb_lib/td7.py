@@ -67,10 +67,14 @@ from cfb_lib.common import (EXTENDABLE_KEYS, atomic_write_text, check_not_longer
 from cfb_lib.config import from_dict, to_dict
 
 _FORMAT = "cfb_lib.td7/1"
-_AGENT_FORMAT = "cfb_lib.td7.agent/2"
-_AGENT_FORMATS = {"cfb_lib.td7.agent/1": None, _AGENT_FORMAT: ("fixed_encoder", "actor", "critic")}
+_AGENT_FORMAT = "cfb_lib.td7.agent/3"
+_AGENT_FORMATS = {"cfb_lib.td7.agent/1": None, "cfb_lib.td7.agent/2": ("fixed_encoder", "actor", "critic"),
+                  _AGENT_FORMAT: ("fixed_encoder", "actor", "critic")}
 """agent-file format -> the networks it holds (None: all of `_NETS`). Version 2 keeps only what `act` and
-`q_values` read, 1.1 of 2.5 MB at the default size; the other networks are set from those on loading."""
+`q_values` read, 1.1 of 2.5 MB at the default size; the other networks are set from those on loading.
+Version 3 stores those weights in float16 (0.54 MB; loaded back into float32 networks): the artifact store
+carries 18 oracles, and the rounding's effect on the returns is measured (benchmarks/td7_half_precision.py,
+docs/deviations.md)."""
 _KEYS = ("observation", "action", "reward", "next_observation")
 LOSS_NAMES = ("critic_loss", "actor_loss", "encoder_loss")
 """Loss columns of `curve.csv`, in order."""
@@ -709,9 +713,23 @@ def oracle_key(run_dir: str | Path) -> str:
     return f"{Path(run_dir).name}/{common.code_digest(TRAINING_CODE)}"
 
 
+def _half(state: dict[str, Tensor], where: str) -> dict[str, Tensor]:
+    """A state dict with its floating-point tensors rounded to float16; one that overflows float16 raises."""
+    out = {}
+    for name, t in state.items():
+        if t.is_floating_point():
+            h = t.detach().to(torch.float16)
+            if not torch.isfinite(h).all() and torch.isfinite(t).all():
+                raise OverflowError(f"{where}.{name}: weights beyond float16's range (max |w| "
+                                    f"{t.abs().max().item():.3g}); not saved in format 3")
+            t = h
+        out[name] = t
+    return out
+
+
 def save_agent(agent: TD7Agent, path: str | Path, key: str | None = None) -> Path:
     """Save the networks that act and value (fixed encoder, actor, critic; no optimisers, no target copies)
-    and the config as a plain dict, atomically. `key` (`oracle_key`) lets a later stage reuse the file
+    in float16 and the config as a plain dict, atomically. `key` (`oracle_key`) lets a later stage reuse the file
     (`agent_key`). What it loads into acts and values as the saved agent; it is not a training state."""
     state = {
         "format": _AGENT_FORMAT,
@@ -719,7 +737,8 @@ def save_agent(agent: TD7Agent, path: str | Path, key: str | None = None) -> Pat
         "obs_dim": agent.obs_dim,
         "act_dim": agent.act_dim,
         "step": agent.step,
-        "nets": {k: getattr(agent, k).state_dict() for k in _AGENT_FORMATS[_AGENT_FORMAT]},
+        "nets": {k: _half(getattr(agent, k).state_dict(), f"{path}: {k}")
+                 for k in _AGENT_FORMATS[_AGENT_FORMAT]},
     }
     if key is not None:
         state["key"] = key
@@ -747,7 +766,9 @@ def load_agent(path: str | Path, device: str | torch.device | None = None) -> TD
     source = {"encoder": "fixed_encoder", "fixed_encoder_target": "fixed_encoder", "actor_target": "actor",
               "critic_target": "critic"}
     for k in _NETS:
-        getattr(agent, k).load_state_dict(nets[k] if k in nets else nets[source[k]])
+        net = getattr(agent, k)
+        saved = nets[k] if k in nets else nets[source[k]]
+        net.load_state_dict({n: t.to(net.state_dict()[n].dtype) for n, t in saved.items()})  # float16 -> float32
     agent.step = int(state["step"])
     return agent
 
@@ -787,19 +808,6 @@ def stage_run_dir(cfg: "TD7Config", context: str, task: str, arrays: dict[str, n
     """The checkpoint folder of one oracle, keyed on its config and its labelled data's content."""
     return common.run_dir(root, f"td7_{context}_{task}_seed{cfg.seed}", to_dict(cfg),
                           data_fingerprint(arrays))
-
-
-def curve_eval(context, task: str, env_cfg, eval_cfg) -> Callable[["TD7Agent", int], dict]:
-    """The stage's learning-curve evaluation: the mean return over `curve_rollouts` episodes on the curve
-    spawns (seed `eval_seed` + 1,000,000, apart from the final evaluation's)."""
-    from cfb_lib import evaluation as ev
-
-    def eval_fn(agent: "TD7Agent", step: int) -> dict:
-        r = ev.evaluate(make_policy(agent), context, task, eval_cfg.curve_rollouts, eval_cfg.eval_seed + 1_000_000,
-                        env_cfg.reward, env_cfg.dense_margin)
-        return {"return": float(np.mean(r))}
-
-    return eval_fn
 
 
 # ------------------------------------------------------------------------------------------------
@@ -848,20 +856,17 @@ def train(cfg: TD7Config, data: dict[str, np.ndarray], out_dir: str | Path, *,
     (to test resumption). A NaN / inf loss raises FloatingPointError naming the first bad update and loss.
     The checkpoint records the `data_fingerprint` of `data`; one made on other data is refused, never resumed.
 
-    Without a checkpoint, a `model.pt` of this folder's key with `num_steps` updates is loaded and returned
-    untrained: the artifact store keeps only the finished model and curve of an oracle (its training state
-    is 5x larger and left out, `.dvcignore`), so a restored oracle is reused; raising `num_steps` then
-    trains afresh, since there is no state to continue (on the machine that trained it, the checkpoint
-    continues it).
+    A `model.pt` of this folder's key with `num_steps` updates is loaded and returned untrained, with or
+    without a checkpoint beside it (so it is never rewritten under a new code digest): the artifact store
+    keeps only the finished model and curve of an oracle (its training state is 5x larger and left out,
+    `.dvcignore`), so a restored oracle is reused; raising `num_steps` then trains afresh when there is no
+    state to continue (on the machine that trained it, the checkpoint continues it). The agent returned
+    after training is the saved model loaded back (float16 weights), so every path evaluates the same oracle.
     """
     out_dir = Path(out_dir)
     ckpt_path, curve_path = out_dir / "checkpoint.pt", out_dir / "curve.csv"
     model_path = out_dir / "model.pt"
     device = get_device(cfg.device)
-    if not ckpt_path.exists():
-        done = finished_oracle(cfg, out_dir, device)
-        if done is not None:
-            return done
     buffer = LAPBuffer(data, device, cfg.alpha, cfg.min_priority)
     agent = TD7Agent(cfg, buffer.obs_dim, buffer.act_dim, device=device)
     fingerprint = {"n": buffer.n, "obs_dim": buffer.obs_dim, "act_dim": buffer.act_dim,
@@ -883,6 +888,10 @@ def train(cfg: TD7Config, data: dict[str, np.ndarray], out_dir: str | Path, *,
             raise ValueError(f"{ckpt_path} was trained on other data ({state.get('data')} vs {fingerprint}); it "
                              "is not resumed: train in a folder keyed on the data "
                              "(common.run_dir(..., td7.data_fingerprint(data)))")
+    done = finished_oracle(cfg, out_dir, device)  # also beside its checkpoint: never re-keyed or rewritten
+    if done is not None:
+        return done
+    if ckpt_path.exists():
         agent.load_state_dict(state["agent"])
         buffer.load_state_dict(state["buffer"])
         curve = list(state["curve"])
@@ -926,8 +935,9 @@ def train(cfg: TD7Config, data: dict[str, np.ndarray], out_dir: str | Path, *,
     _raise_if_bad(bad_step)
     if curve:
         _write_curve(curve_path, curve)
-    if agent.step == cfg.num_steps:
+    if agent.step == cfg.num_steps:  # the oracle is its stored (float16) model, on every path
         save_agent(agent, model_path, key=oracle_key(out_dir))
+        return load_agent(model_path, device=device)
     return agent
 
 

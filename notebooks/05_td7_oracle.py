@@ -63,7 +63,7 @@ for stale in sorted(p for p in MODELS.iterdir() if p.name not in wanted):  # a c
 records, curves, seconds, reused, other_code = [], [], {}, [], {}
 for ctx_name, task in RUNS:
     arrays = td7_lib.labelled_arrays(data.load_dataset(f"data/datasets/{ctx_name}.npz"), task, ENV)
-    eval_fn = td7_lib.curve_eval(CONTEXTS[ctx_name], task, ENV, EVAL)
+    eval_fn = ev.curve_eval(td7_lib.make_policy, CONTEXTS[ctx_name], task, ENV, EVAL)
     # checkpoint folder keyed on the config and the labelled data's content: other data, new folder
     run_dir = td7_lib.stage_run_dir(CFG, ctx_name, task, arrays)
     model, curve_file = MODELS / f"{ctx_name}_{task}.pt", MODELS / f"{ctx_name}_{task}_curve.csv"
@@ -76,10 +76,10 @@ for ctx_name, task in RUNS:
     else:
         # trains, continues a checkpoint, or loads the folder's finished model.pt (what the store keeps)
         agent = td7_lib.train(CFG, arrays, run_dir, eval_fn=eval_fn, progress=progress)
-        trained_under = td7_lib.agent_key(run_dir / "model.pt") or key
+        trained_under = td7_lib.agent_key(run_dir / "model.pt")
         if trained_under != key:  # a stored oracle of other training code: kept under its own key, so the
             other_code[f"{ctx_name}/{task}"] = trained_under.split("/")[-1]  # warning shows on each run
-        td7_lib.save_agent(agent, model, key=trained_under)
+        common.atomic_copy(run_dir / "model.pt", model)  # the oracle's own file, byte for byte
         common.atomic_write_text(curve_file, (run_dir / "curve.csv").read_text())
         seconds[f"{ctx_name}/{task}"] = round(time.perf_counter() - t0, 1)
     curve = pd.read_csv(curve_file).assign(context=ctx_name, task=task)

@@ -431,6 +431,48 @@ def test_save_load_round_trip(tmp_path):
     assert td7.agent_key(tmp_path / "bad.pt") is None
 
 
+def test_agent_files_hold_float16_weights_and_older_float32_files_still_load(tmp_path):
+    """Format 3 stores the weights rounded to float16 (half the store's bytes per oracle) and loads them into
+    float32 networks; a format 2 file (float32) loads exactly; weights beyond float16's range are refused."""
+    agent = td7.TD7Agent(tiny_cfg(), 4, 2, device="cpu")  # fresh float32 weights, not yet rounded
+    td7.save_agent(agent, tmp_path / "a.pt", key="td7_x_seed0_1/abc")
+    state = td7.load_checkpoint(tmp_path / "a.pt")
+    assert state["format"] == "cfb_lib.td7.agent/3"
+    assert all(t.dtype == torch.float16 for net in state["nets"].values() for t in net.values()
+               if t.is_floating_point())
+    loaded = td7.load_agent(tmp_path / "a.pt")
+    for k in ("fixed_encoder", "actor", "critic"):
+        a, b = getattr(agent, k).state_dict(), getattr(loaded, k).state_dict()
+        for n in a:
+            assert b[n].dtype == torch.float32 and torch.equal(b[n], a[n].half().float()), (k, n)
+            assert torch.allclose(b[n], a[n], rtol=2 ** -10, atol=1e-7), (k, n)
+    # rounding is done once: a loaded agent saved again holds the same weights
+    td7.save_agent(loaded, tmp_path / "b.pt", key="td7_x_seed0_1/abc")
+    again = td7.load_agent(tmp_path / "b.pt")
+    assert all(torch.equal(again.tensors()[k], loaded.tensors()[k]) for k in loaded.tensors())
+    # a format 2 file (float32 weights) loads bit for bit
+    old = {**state, "format": "cfb_lib.td7.agent/2",
+           "nets": {k: getattr(agent, k).state_dict() for k in ("fixed_encoder", "actor", "critic")}}
+    td7.save_checkpoint(tmp_path / "v2.pt", old)
+    v2 = td7.load_agent(tmp_path / "v2.pt")
+    obs = torch.randn(5, 4)
+    assert torch.equal(v2.act(obs), agent.act(obs)) and td7.agent_key(tmp_path / "v2.pt") == "td7_x_seed0_1/abc"
+    with torch.no_grad():
+        agent.actor.state_dict()[next(iter(agent.actor.state_dict()))].view(-1)[0] = 1e6
+    with pytest.raises(OverflowError, match="actor.*float16"):
+        td7.save_agent(agent, tmp_path / "c.pt")
+    assert not (tmp_path / "c.pt").exists()
+
+
+def test_the_oracle_key_does_not_cover_the_evaluation_code():
+    """The digest that keys a stored oracle covers the training code only: an evaluation change (the curve
+    evaluation lives in cfb_lib.evaluation) does not make every stored oracle "other training code"."""
+    from cfb_lib import common
+
+    closure = common.module_closure(td7.TRAINING_CODE)
+    assert "td7" in closure and "evaluation" not in closure and "planner" not in closure
+
+
 def assert_same(a, b, where="checkpoint"):
     """Recursive exact equality of checkpoint contents (tensors, dicts, lists, NaN-aware floats)."""
     if isinstance(a, torch.Tensor):
@@ -520,6 +562,16 @@ def test_a_stored_finished_oracle_is_reused_without_its_checkpoint(tmp_path, mon
         m.setattr(td7.common, "code_digest", lambda entries: "0123456789abcdef")
         with pytest.warns(UserWarning, match="other training code"):
             assert td7.finished_oracle(tiny_cfg(num_steps=20, **kw), run).step == 20
+    # Beside its checkpoint, a finished model is loaded too, never rewritten under a new code digest.
+    done = tmp_path / "td7_done"
+    td7.train(tiny_cfg(num_steps=20, **kw), data, done, progress=False)
+    before = (done / "model.pt").read_bytes()
+    with monkeypatch.context() as m:
+        m.setattr(td7.TD7Agent, "update", no_update)
+        m.setattr(td7.common, "code_digest", lambda entries: "0123456789abcdef")
+        with pytest.warns(UserWarning, match="other training code"):
+            assert td7.train(tiny_cfg(num_steps=20, **kw), data, done, progress=False).step == 20
+    assert (done / "model.pt").read_bytes() == before and (done / "checkpoint.pt").exists()
     # Raising num_steps without the training state trains afresh, as a straight run of that length.
     longer = td7.train(tiny_cfg(num_steps=30, **kw), data, run, progress=False)
     straight = td7.train(tiny_cfg(num_steps=30, **kw), data, tmp_path / "straight", progress=False)
