@@ -1,0 +1,135 @@
+"""The README's user story on a fresh clone, timed: restore, add a context of one's own, `dvc repro`.
+
+    python benchmarks/user_story.py --workdir /tmp/story [--targets cfb] [--context-file mine.yaml]
+                                    [--rerun results]
+
+1. `git clone --no-local` of this repository into `<workdir>/clone` (its size measured as `du` of the
+   clone), with this checkout's `.venv` linked in (what `make setup` would build from environment.lock);
+2. `make restore`, timed, then `dvc status`: the stages that are not up to date (none, when every stage
+   of the committed run is stored);
+3. optionally `--rerun STAGE ...`: `dvc repro --force --single-item` of committed stages on the restored
+   inputs, then `python -m cfb_lib.compare` against the committed outputs (identical on the CPU type that
+   made them, "agrees" within the CIs on another);
+4. the context of `--context-file` (a YAML mapping `name: {task, obstacles, ...}`; default the README's
+   `bottom_gate`) is added to `contexts` in params.yaml, and `dvc repro [TARGETS]` runs, each stage's
+   wall time taken from the moment DVC starts it; which stages ran, whether an `fb@<seed>` stage ran
+   (it must not: FB depends only on the train data), `dvc status` afterwards, and whether Table 1 has the
+   new context's row.
+
+Writes `results/user_story.json` here (machine, times per stage, sizes, checks) and prints it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from cfb_lib import common  # noqa: E402
+
+EXAMPLE = {"bottom_gate": {"task": "reach_bottom_right",
+                           "obstacles": [{"center": [0.0, -0.24], "half_size": [0.02, 0.06]}]}}
+"""the README's example context (`## Your own context`)"""
+
+
+def run(cmd: list[str], cwd: Path, log: Path) -> tuple[float, list[tuple[str, float]]]:
+    """Run `cmd`, its output appended to `log`; (wall seconds, [(DVC stage, seconds from its start to the
+    next stage's start or the end)]). Raises with the log's tail when it fails."""
+    t0 = time.perf_counter()
+    starts: list[tuple[str, float]] = []
+    with open(log, "a") as fh:
+        fh.write(f"\n$ {' '.join(cmd)}\n")
+        fh.flush()
+        proc = subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        for line in proc.stdout:
+            fh.write(line)
+            fh.flush()
+            m = re.match(r"Running stage '([^']+)'", line.strip())
+            if m:
+                starts.append((m.group(1), time.perf_counter()))
+        rc = proc.wait()
+    end = time.perf_counter()
+    if rc != 0:
+        tail = log.read_text()[-3000:]
+        raise SystemExit(f"{' '.join(cmd)} failed ({rc}); the end of {log}:\n{tail}")
+    stages = [(name, round((starts[i + 1][1] if i + 1 < len(starts) else end) - t, 1))
+              for i, (name, t) in enumerate(starts)]
+    return round(end - t0, 1), stages
+
+
+def stale_stages(clone: Path) -> list[str]:
+    """Stage names that `dvc status` reports as changed."""
+    out = subprocess.run([str(clone / ".venv/bin/dvc"), "status"], cwd=clone, capture_output=True, text=True,
+                         check=True).stdout
+    return [line[:-1] for line in out.splitlines() if re.match(r"^[A-Za-z0-9_@.\-]+:$", line)]
+
+
+def add_context(params: Path, entry: dict) -> None:
+    """Insert `entry` (name -> settings) at the top of params.yaml's `contexts` mapping, comments kept."""
+    text = params.read_text()
+    name = next(iter(entry))
+    if name in (yaml.safe_load(text).get("contexts") or {}):
+        raise SystemExit(f"params.yaml already has a context {name!r}")
+    block = yaml.safe_dump(entry, default_flow_style=None, sort_keys=False)
+    block = "".join(f"  {line}\n" for line in block.splitlines())
+    new, n = re.subn(r"^contexts:[^\n]*\n", lambda m: m.group(0) + block, text, count=1, flags=re.M)
+    if n != 1:
+        raise SystemExit(f"{params}: no top-level `contexts:` key")
+    common.atomic_write_text(params, new)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--workdir", required=True, help="a new or empty folder for the clone")
+    ap.add_argument("--context-file", default=None, help="YAML: {name: {task: ..., obstacles: [...]}}")
+    ap.add_argument("--targets", nargs="*", default=[], help="dvc repro targets (default: everything)")
+    ap.add_argument("--rerun", nargs="*", default=[], help="committed stages to re-run and compare first")
+    a = ap.parse_args()
+    entry = EXAMPLE if a.context_file is None else yaml.safe_load(Path(a.context_file).read_text())
+    if not isinstance(entry, dict) or len(entry) != 1:
+        raise SystemExit("--context-file must hold one mapping `name: {task: ..., obstacles: [...]}`")
+    work = Path(a.workdir)
+    clone, log = work / "clone", work / "user_story.log"
+    if clone.exists():
+        raise SystemExit(f"{clone} exists: give a new --workdir")
+    work.mkdir(parents=True, exist_ok=True)
+    rec: dict = {"machine": common.machine_info(), "commit": subprocess.run(
+        ["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip(),
+        "context": entry, "targets": a.targets}
+    rec["clone_seconds"], _ = run(["git", "clone", "-q", "--no-local", str(ROOT), str(clone)], work, log)
+    rec["clone_mb"] = round(sum(f.stat().st_size for f in clone.rglob("*") if f.is_file()) / 2 ** 20, 1)
+    (clone / ".venv").symlink_to(ROOT / ".venv")
+    rec["restore_seconds"], _ = run(["make", "restore"], clone, log)
+    rec["stale_after_restore"] = stale_stages(clone)
+    dvc = str(clone / ".venv/bin/dvc")
+    if a.rerun:
+        rec["rerun_seconds"] = {}
+        for stage in a.rerun:
+            rec["rerun_seconds"][stage], _ = run([dvc, "repro", "--force", "--single-item", stage], clone, log)
+        cmp = subprocess.run([str(clone / ".venv/bin/python"), "-m", "cfb_lib.compare"], cwd=clone,
+                             capture_output=True, text=True)
+        rec["compare_exit"], rec["compare"] = cmp.returncode, cmp.stdout[-4000:]
+    add_context(clone / "params.yaml", entry)
+    rec["repro_seconds"], stages = run([dvc, "repro", *a.targets], clone, log)
+    rec["stages_seconds"] = dict(stages)
+    rec["fb_retrained"] = sorted(s for s, _ in stages if s.startswith("fb@"))
+    rec["stale_after_repro"] = stale_stages(clone)
+    table = clone / "results/table1.csv"
+    name = next(iter(entry))
+    rec["table1_has_context"] = table.exists() and any(
+        line.split(",")[0] == name for line in table.read_text().splitlines()[1:])
+    rec["log"] = str(log)
+    common.write_json(ROOT / "results/user_story.json", rec)
+    print(common.read_json(ROOT / "results/user_story.json"))
+
+
+if __name__ == "__main__":
+    main()
