@@ -113,8 +113,13 @@ def main() -> None:
     path = Path(f"results/td7_half_precision_seed{a.seed}{'_perturbed' if a.perturb else ''}.csv")
     before = pd.read_csv(path) if path.exists() else pd.DataFrame(columns=["context", "task"])
     old = {(r.context, r.task): r._asdict() for r in before.drop(columns="Index", errors="ignore").itertuples()}
-    rows = [old.get((r["context"], r["task"]), r) if r["format"] == "cfb_lib.td7.agent/3" else r for r in rows]
-    out = pd.DataFrame(rows).drop(columns="Index", errors="ignore")
+    # and the rows of oracles this call skipped (`--only`, not yet trained) stay
+    merged = dict(old)
+    for r in rows:
+        key = (r["context"], r["task"])
+        if r["format"] != "cfb_lib.td7.agent/3" or key not in old:
+            merged[key] = r
+    out = pd.DataFrame(list(merged.values())).drop(columns="Index", errors="ignore")
     common.atomic_write_text(path, out.to_csv(index=False))
     print(out.to_string(index=False))
 
