@@ -70,9 +70,9 @@ def main() -> None:
     contexts = envs.load_contexts({"contexts": P["contexts"]})
     rows = []
     for ctx_name, task in td7_lib.stage_runs(contexts, envs.parse_train_tasks(P["train_tasks"])):
-        ds = data.load_dataset(f"data/datasets/{ctx_name}.npz")
         if a.only and f"{ctx_name}/{task}" not in a.only:
             continue
+        ds = data.load_dataset(f"data/datasets/{ctx_name}.npz")
         arrays = td7_lib.labelled_arrays(ds, task, env)
         run_model = td7_lib.stage_run_dir(cfg, ctx_name, task, arrays, root=a.root) / "model.pt"
         stage_file = Path(f"data/models/td7/seed{a.seed}/{ctx_name}_{task}.pt")

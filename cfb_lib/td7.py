@@ -767,8 +767,9 @@ def load_agent(path: str | Path, device: str | torch.device | None = None) -> TD
               "critic_target": "critic"}
     for k in _NETS:
         net = getattr(agent, k)
+        own = net.state_dict()
         saved = nets[k] if k in nets else nets[source[k]]
-        net.load_state_dict({n: t.to(net.state_dict()[n].dtype) for n, t in saved.items()})  # float16 -> float32
+        net.load_state_dict({n: t.to(own[n].dtype) for n, t in saved.items()})  # float16 -> float32
     agent.step = int(state["step"])
     return agent
 
@@ -867,9 +868,8 @@ def train(cfg: TD7Config, data: dict[str, np.ndarray], out_dir: str | Path, *,
     ckpt_path, curve_path = out_dir / "checkpoint.pt", out_dir / "curve.csv"
     model_path = out_dir / "model.pt"
     device = get_device(cfg.device)
-    buffer = LAPBuffer(data, device, cfg.alpha, cfg.min_priority)
-    agent = TD7Agent(cfg, buffer.obs_dim, buffer.act_dim, device=device)
-    fingerprint = {"n": buffer.n, "obs_dim": buffer.obs_dim, "act_dim": buffer.act_dim,
+    obs, act = _check_data(data)[:2]  # clear errors first; the buffer is built only if there is training to do
+    fingerprint = {"n": obs.shape[0], "obs_dim": obs.shape[1], "act_dim": act.shape[1],
                    "sha": data_fingerprint(data)}
     curve: list[dict[str, Any]] = []
     cfg_dict = _config_dict(cfg)
@@ -891,6 +891,8 @@ def train(cfg: TD7Config, data: dict[str, np.ndarray], out_dir: str | Path, *,
     done = finished_oracle(cfg, out_dir, device)  # also beside its checkpoint: never re-keyed or rewritten
     if done is not None:
         return done
+    buffer = LAPBuffer(data, device, cfg.alpha, cfg.min_priority)
+    agent = TD7Agent(cfg, buffer.obs_dim, buffer.act_dim, device=device)
     if ckpt_path.exists():
         agent.load_state_dict(state["agent"])
         buffer.load_state_dict(state["buffer"])
