@@ -372,6 +372,23 @@ def test_data_readme_is_tracked_and_names_every_folder_and_stage():
         assert stage in text
 
 
+def test_readme_table1_is_the_committed_results_table():
+    """The README's Table 1 is copied from `results/table1.md`, never typed: its rows must be that file's rows."""
+    table = [line for line in (ROOT / "results" / "table1.md").read_text().splitlines() if line.startswith("|")]
+    readme = (ROOT / "README.md").read_text().splitlines()
+    start = next((i for i, line in enumerate(readme) if line.startswith("### Table 1")), None)
+    assert start is not None, "README.md has no '### Table 1' section"
+    rows = []
+    for line in readme[start + 1:]:
+        if line.startswith("|"):
+            rows.append(line)
+        elif rows:
+            break
+    assert rows == table, "README.md's Table 1 differs from results/table1.md: copy the file's rows"
+    note = next(line for line in (ROOT / "results" / "table1.md").read_text().splitlines() if line.startswith("IQM"))
+    assert note in readme, "README.md lacks results/table1.md's note line under Table 1"
+
+
 # ------------------------------------------------------------------------------- 9. common helpers
 
 
