@@ -1,7 +1,7 @@
 """The README's user story on a fresh clone, timed: restore, add a context of one's own, `dvc repro`.
 
-    python benchmarks/user_story.py --workdir /tmp/story [--targets cfb] [--context-file mine.yaml]
-                                    [--rerun results]
+    python benchmarks/user_story.py --workdir DIR [--targets cfb] [--context-file mine.yaml]
+                                    [--rerun results] [--runner dvc|sweep]
 
 1. `git clone --no-local` of this repository into `<workdir>/clone` (its size measured as `du` of the
    clone), with this checkout's `.venv` linked in (what `make setup` would build from environment.lock);
@@ -14,7 +14,9 @@
    `bottom_gate`) is added to `contexts` in params.yaml, and `dvc repro [TARGETS]` runs, each stage's
    wall time taken from the moment DVC starts it; which stages ran, whether an `fb@<seed>` stage ran
    (it must not: FB depends only on the train data), `dvc status` afterwards, and whether Table 1 has the
-   new context's row.
+   new context's row. With `--runner sweep` step 4 runs `python -m cfb_lib.sweep [TARGETS]` instead: the
+   same stages, the independent ones side by side (one per core); each item's time is then from its
+   submission to its end, so it includes any wait for a free core.
 
 Writes `results/user_story.json` here (machine, times per stage, sizes, checks) and prints it.
 """
@@ -39,12 +41,16 @@ EXAMPLE = {"bottom_gate": {"task": "reach_bottom_right",
                            "obstacles": [{"center": [0.0, -0.24], "half_size": [0.02, 0.06]}]}}
 """the README's example context (`## Your own context`)"""
 
+SWEEP_EVENT = re.compile(r"^\[\s*([0-9.]+) s\] (\S+) (submitted|finished) ·")
+"""a progress line of `cfb_lib.sweep`: seconds since its start, item, event"""
+
 
 def run(cmd: list[str], cwd: Path, log: Path) -> tuple[float, list[tuple[str, float]]]:
     """Run `cmd`, its output appended to `log`; (wall seconds, [(DVC stage, seconds from its start to the
     next stage's start or the end)]). Raises with the log's tail when it fails."""
     t0 = time.perf_counter()
     starts: list[tuple[str, float]] = []
+    events: list[tuple[str, str, float]] = []  # (sweep item, "submitted" | "finished", seconds)
     with open(log, "a") as fh:
         fh.write(f"\n$ {' '.join(cmd)}\n")
         fh.flush()
@@ -55,6 +61,9 @@ def run(cmd: list[str], cwd: Path, log: Path) -> tuple[float, list[tuple[str, fl
             m = re.match(r"Running stage '([^']+)'", line.strip())
             if m:
                 starts.append((m.group(1), time.perf_counter()))
+            m = SWEEP_EVENT.match(line.strip())
+            if m:
+                events.append((m.group(2), m.group(3), float(m.group(1))))
         rc = proc.wait()
     end = time.perf_counter()
     if rc != 0:
@@ -62,6 +71,8 @@ def run(cmd: list[str], cwd: Path, log: Path) -> tuple[float, list[tuple[str, fl
         raise SystemExit(f"{' '.join(cmd)} failed ({rc}); the end of {log}:\n{tail}")
     stages = [(name, round((starts[i + 1][1] if i + 1 < len(starts) else end) - t, 1))
               for i, (name, t) in enumerate(starts)]
+    submitted = {n: t for n, e, t in events if e == "submitted"}
+    stages += [(n, round(t - submitted[n], 1)) for n, e, t in events if e == "finished" and n in submitted]
     return round(end - t0, 1), stages
 
 
@@ -92,6 +103,8 @@ def main() -> None:
     ap.add_argument("--context-file", default=None, help="YAML: {name: {task: ..., obstacles: [...]}}")
     ap.add_argument("--targets", nargs="*", default=[], help="dvc repro targets (default: everything)")
     ap.add_argument("--rerun", nargs="*", default=[], help="committed stages to re-run and compare first")
+    ap.add_argument("--runner", choices=("dvc", "sweep"), default="dvc",
+                    help="dvc: `dvc repro` (one stage after another); sweep: `python -m cfb_lib.sweep` (side by side)")
     a = ap.parse_args()
     entry = EXAMPLE if a.context_file is None else yaml.safe_load(Path(a.context_file).read_text())
     if not isinstance(entry, dict) or len(entry) != 1:
@@ -103,7 +116,7 @@ def main() -> None:
     work.mkdir(parents=True, exist_ok=True)
     rec: dict = {"machine": common.machine_info(), "commit": subprocess.run(
         ["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip(),
-        "context": entry, "targets": a.targets}
+        "context": entry, "targets": a.targets, "runner": a.runner}
     rec["clone_seconds"], _ = run(["git", "clone", "-q", "--no-local", str(ROOT), str(clone)], work, log)
     rec["clone_mb"] = round(sum(f.stat().st_size for f in clone.rglob("*") if f.is_file()) / 2 ** 20, 1)
     (clone / ".venv").symlink_to(ROOT / ".venv")
@@ -118,7 +131,9 @@ def main() -> None:
                              capture_output=True, text=True)
         rec["compare_exit"], rec["compare"] = cmp.returncode, cmp.stdout[-4000:]
     add_context(clone / "params.yaml", entry)
-    rec["repro_seconds"], stages = run([dvc, "repro", *a.targets], clone, log)
+    cmd = ([dvc, "repro", *a.targets] if a.runner == "dvc"
+           else [str(clone / ".venv/bin/python"), "-m", "cfb_lib.sweep", *a.targets])
+    rec["repro_seconds"], stages = run(cmd, clone, log)
     rec["stages_seconds"] = dict(stages)
     rec["fb_retrained"] = sorted(s for s, _ in stages if s.startswith("fb@"))
     rec["stale_after_repro"] = stale_stages(clone)
@@ -126,7 +141,7 @@ def main() -> None:
     name = next(iter(entry))
     rec["table1_has_context"] = table.exists() and any(
         line.split(",")[0] == name for line in table.read_text().splitlines()[1:])
-    rec["log"] = str(log)
+    rec["log"] = f"{log.name} in --workdir"
     common.write_json(ROOT / "results/user_story.json", rec)
     print(common.read_json(ROOT / "results/user_story.json"))
 
