@@ -293,6 +293,7 @@ stages:
       - cfb_lib/planner.py
       - cfb_lib/plots.py
       - cfb_lib/rnd.py
+      - cfb_lib/store.py
       - data/datasets
       - data/models/fb
       - metrics/td7
@@ -306,6 +307,8 @@ stages:
       - fb
       - seeds
     outs:
+      - data/cache/dataset_size:
+          persist: true  # finished points are stored and reused: adding a context computes only its own points
       - reports/07_dataset_size.ipynb:
           cache: false
       - figures/cfb_dataset_size.png:

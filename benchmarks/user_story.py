@@ -16,7 +16,8 @@
    (it must not: FB depends only on the train data), `dvc status` afterwards, and whether Table 1 has the
    new context's row. With `--runner sweep` step 4 runs `python -m cfb_lib.sweep [TARGETS]` instead: the
    same stages, the independent ones side by side (one per core); each item's time is then from its
-   submission to its end, so it includes any wait for a free core.
+   submission to its end, so it includes any wait for a free core; `notebook_seconds` (papermill's record
+   of each stage notebook run) has the time each stage itself ran.
 
 Writes `results/user_story.json` here (machine, times per stage, sizes, checks) and prints it.
 """
@@ -24,10 +25,12 @@ Writes `results/user_story.json` here (machine, times per stage, sizes, checks) 
 from __future__ import annotations
 
 import argparse
+import json
 import re
 import subprocess
 import sys
 import time
+from datetime import datetime
 from pathlib import Path
 
 import yaml
@@ -74,6 +77,18 @@ def run(cmd: list[str], cwd: Path, log: Path) -> tuple[float, list[tuple[str, fl
     submitted = {n: t for n, e, t in events if e == "submitted"}
     stages += [(n, round(t - submitted[n], 1)) for n, e, t in events if e == "finished" and n in submitted]
     return round(end - t0, 1), stages
+
+
+def notebook_seconds(clone: Path, since: float) -> dict[str, float]:
+    """Run time of each report notebook executed after `since` (a Unix time), from papermill's own record
+    (`metadata.papermill.duration`): a stage's time without any wait for a free core."""
+    out = {}
+    for nb in sorted((clone / "reports").glob("*.ipynb")):
+        meta = json.loads(nb.read_text()).get("metadata", {}).get("papermill", {})
+        start = meta.get("start_time")
+        if start and datetime.fromisoformat(start).timestamp() >= since and meta.get("duration") is not None:
+            out[nb.name] = round(float(meta["duration"]), 1)
+    return out
 
 
 def stale_stages(clone: Path) -> list[str]:
@@ -133,8 +148,10 @@ def main() -> None:
     add_context(clone / "params.yaml", entry)
     cmd = ([dvc, "repro", *a.targets] if a.runner == "dvc"
            else [str(clone / ".venv/bin/python"), "-m", "cfb_lib.sweep", *a.targets])
+    since = time.time()
     rec["repro_seconds"], stages = run(cmd, clone, log)
     rec["stages_seconds"] = dict(stages)
+    rec["notebook_seconds"] = notebook_seconds(clone, since)
     rec["fb_retrained"] = sorted(s for s, _ in stages if s.startswith("fb@"))
     rec["stale_after_repro"] = stale_stages(clone)
     table = clone / "results/table1.csv"

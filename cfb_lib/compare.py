@@ -8,8 +8,9 @@ A run on another CPU type diverges bit-wise from the committed one (float reduct
 the wrong test. Table 1 cells are compared through their 95 % bootstrap CIs: a cell *differs* when the two
 intervals are disjoint, *agrees* when they overlap and is *identical* when IQM and CI are equal. The scalar
 metrics (`metrics/*.json`, wall times and machine facts left out) have no CI; the ones whose relative change
-exceeds `--rtol` are listed for information. The exit status is 1 when a Table 1 cell differs or is missing on
-one side, else 0.
+exceeds `--rtol` are listed for information; records of a list are matched by their context, task, method
+and seed where they carry them. The exit status is 1 when a Table 1 cell differs or the run lacks one of the
+reference's cells, else 0. Cells only the run has (*new in run*: a context of your own) are listed, not failed.
 """
 
 from __future__ import annotations
@@ -84,7 +85,7 @@ def _table(src: Source) -> pd.DataFrame:
 
 def compare_tables(run: pd.DataFrame, ref: pd.DataFrame) -> pd.DataFrame:
     """One row per Table 1 cell of either side: both IQMs and CIs and a status
-    (identical | agree | DIFFER | missing in run | missing in reference)."""
+    (identical | agree | DIFFER | missing in run | new in run)."""
     cols = [*KEY, "iqm", "ci_low", "ci_high"]
     m = run[cols].merge(ref[cols], on=KEY, how="outer", suffixes=("_run", "_ref"), indicator=True)
 
@@ -92,7 +93,7 @@ def compare_tables(run: pd.DataFrame, ref: pd.DataFrame) -> pd.DataFrame:
         if r["_merge"] == "right_only":
             return "missing in run"
         if r["_merge"] == "left_only":
-            return "missing in reference"
+            return "new in run"
         a = (r["iqm_run"], r["ci_low_run"], r["ci_high_run"])
         b = (r["iqm_ref"], r["ci_low_ref"], r["ci_high_ref"])
         if a == b:
@@ -104,6 +105,23 @@ def compare_tables(run: pd.DataFrame, ref: pd.DataFrame) -> pd.DataFrame:
     return m.drop(columns="_merge").sort_values(KEY).reset_index(drop=True)
 
 
+ITEM_KEYS = ("context", "task", "method", "seed")
+"""fields that name a list item (a Table 1 cell's record): such items are matched by them, not by position"""
+
+
+def _item_names(items: list) -> list[str]:
+    """`top_left/reach_top_left` for each record that carries ITEM_KEYS, so that a context added to a run
+    leaves the other records matched with their own reference records; positions when any item lacks them
+    or two items share a name."""
+    names = []
+    for item in items:
+        fields = [item.get(k) for k in ITEM_KEYS] if isinstance(item, dict) else []
+        names.append("/".join(str(v) for v in fields if isinstance(v, (str, int)) and not isinstance(v, bool)))
+    if all(names) and len(set(names)) == len(names):
+        return names
+    return [str(i) for i in range(len(items))]
+
+
 def flatten(obj, prefix: str = "") -> dict[str, float]:
     """Numeric leaves of a metrics object as {'a.b.0': value}; long lists are left out."""
     out: dict[str, float] = {}
@@ -112,8 +130,8 @@ def flatten(obj, prefix: str = "") -> dict[str, float]:
             out.update(flatten(v, f"{prefix}{k}."))
     elif isinstance(obj, list):
         if len(obj) <= MAX_LIST:
-            for i, v in enumerate(obj):
-                out.update(flatten(v, f"{prefix}{i}."))
+            for name, v in zip(_item_names(obj), obj):
+                out.update(flatten(v, f"{prefix}{name}."))
     elif isinstance(obj, (int, float)) and not isinstance(obj, bool):
         out[prefix[:-1]] = float(obj)
     return out
@@ -162,13 +180,14 @@ def main(argv: list[str] | None = None) -> int:
         print(metrics.to_string(index=False, float_format=lambda v: f"{v:.4g}"))
     else:
         print(f"\nNo scalar metric changed by more than {a.rtol:.0%}.")
-    bad = cells["status"].isin(["DIFFER", "missing in run", "missing in reference"])
+    bad = cells["status"].isin(["DIFFER", "missing in run"])
     if a.json:
         from cfb_lib.common import write_json
         write_json(a.json, {"reference": ref.name, "run": run.name, "cells": cells.to_dict("records"),
                             "metrics_changed": metrics.to_dict("records"), "cells_differ": int(bad.sum())})
     print(f"\n{'REPRODUCTION DIFFERS' if bad.any() else 'Reproduction agrees'}: "
-          f"{int(bad.sum())} of {len(cells)} Table 1 cells differ beyond their CIs or are missing.")
+          f"{int(bad.sum())} of {int((cells['status'] != 'new in run').sum())} reference Table 1 cells differ beyond "
+          "their CIs or are missing from the run.")
     return 1 if bad.any() else 0
 
 

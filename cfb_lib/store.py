@@ -148,6 +148,22 @@ def push(root: str | Path = ".", prune: bool = True) -> None:
         _dvc("gc", "--workspace", "--cloud", "--force", "-q", root=root)
 
 
+def prune_folder(folder: str | Path, keep: list[str | Path]) -> list[Path]:
+    """Delete the files directly in `folder` that `keep` does not name; the deleted paths, sorted.
+
+    For a stage output that DVC keeps while the stage runs (`persist: true`, such as the dataset-size
+    points): what the current run no longer reads (points of superseded inputs or of a removed context)
+    would otherwise be stored with it, run after run."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise FileNotFoundError(f"{folder}: no such folder to prune")
+    kept = {Path(k).resolve() for k in keep}
+    gone = sorted(f for f in folder.iterdir() if f.is_file() and f.resolve() not in kept)
+    for f in gone:
+        f.unlink()
+    return gone
+
+
 def store_size(root: str | Path = ".") -> int:
     """Bytes of the objects in the store."""
     base = Path(root) / STORE / "files"

@@ -36,7 +36,7 @@ import numpy as np
 import pandas as pd
 
 from cfb_lib import cfb as cfb_lib, common, config, data, envs, evaluation as ev, plots
-from cfb_lib import dataset_size, fb as fb_lib
+from cfb_lib import dataset_size, fb as fb_lib, store
 
 P = config.fill(runtime=runtime, env=env, contexts=contexts, evaluation=evaluation, cfb=cfb,
                 classifiers=classifiers, fb=fb, seeds=seeds)
@@ -62,11 +62,16 @@ pd.DataFrame({c.name: {"collected": collected[c.name], "sizes": [min(n, collecte
 # torch thread each, so the result does not depend on the number of workers. Each finished point is cached in
 # `data/cache/dataset_size/` under a hash of its settings and of the bytes of the files it reads (train and
 # test datasets, the seed's FB model): an interrupted stage resumes with the points it has not done, and
-# `python -m cfb_lib.dataset_size` computes them ahead of the stage.
+# `python -m cfb_lib.dataset_size` computes them ahead of the stage. The folder is the stage's stored output
+# (DVC `persist`): after a restore the committed run's points are reused, so a new context computes only its
+# own, and the points this run does not read (superseded inputs, a removed context) are deleted.
 
 # %%
 points, settings = dataset_size.stage_points(P, SEEDS)
-done = dataset_size.run_points(points, settings, "data/cache/dataset_size", CFB.workers, progress)
+CACHE = "data/cache/dataset_size"
+done = dataset_size.run_points(points, settings, CACHE, CFB.workers, progress)
+pruned = store.prune_folder(CACHE, [dataset_size.cache_path(p, settings, CACHE) for p in points])
+print(f"{len(points)} points; {len(pruned)} superseded cache entries deleted")
 records = [rec for d in done for rec in d["records"]]
 checks = [d["check"] for d in done]
 returns = pd.DataFrame(records)

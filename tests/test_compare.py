@@ -47,6 +47,11 @@ def test_a_missing_cell_fails_and_an_agreeing_run_passes(tmp_path):
     assert compare.main(["--reference", str(ref), "--run", str(short)]) == 1
     same = _write(tmp_path / "same", ROWS, {"a": 1.01})
     assert compare.main(["--reference", str(ref), "--run", str(same)]) == 0
+    # a run with a context of its own: the extra cells are listed as new, not failed
+    assert compare.main(["--reference", str(short), "--run", str(ref)]) == 0
+    cells = compare.compare_tables(compare._table(compare.Source(str(ref), ref)),
+                                   compare._table(compare.Source(str(short), short)))
+    assert cells.set_index("method").loc["TD7", "status"] == "new in run"
 
 
 def test_git_reference_and_clear_errors(tmp_path):
@@ -69,3 +74,15 @@ def test_git_reference_and_clear_errors(tmp_path):
 def test_flatten_keeps_short_lists_and_skips_long_ones():
     flat = compare.flatten({"x": {"y": [1, 2]}, "r": list(range(20)), "ok": True, "s": "text"})
     assert flat == {"x.y.0": 1.0, "x.y.1": 2.0}
+
+
+def test_flatten_matches_records_by_their_context_not_their_position():
+    ref = {"td7": [{"context": "top_left", "task": "reach_top_left", "iqm": 687.5},
+                   {"context": "top_middle", "task": "reach_top_right", "iqm": 0.0}]}
+    run = {"td7": [ref["td7"][0], {"context": "mine", "task": "reach_bottom_right", "iqm": 5.0}, ref["td7"][1]]}
+    a, b = compare.flatten(run), compare.flatten(ref)
+    assert a["td7.top_middle/reach_top_right.iqm"] == b["td7.top_middle/reach_top_right.iqm"] == 0.0
+    assert set(a) - set(b) == {"td7.mine/reach_bottom_right.iqm"}
+    # records without names, or with a shared name, fall back to positions
+    assert set(compare.flatten({"x": [{"v": 1}, {"v": 2}]})) == {"x.0.v", "x.1.v"}
+    assert set(compare.flatten({"x": [{"seed": 0, "v": 1}, {"seed": 0, "v": 2}]})) == {"x.0.seed", "x.0.v", "x.1.seed", "x.1.v"}

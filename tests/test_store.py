@@ -141,3 +141,17 @@ def test_the_store_keeps_a_td7_oracle_model_but_an_fb_runs_training_state(tmp_pa
         listing[run] = {e["relpath"] for e in entries}
     assert listing["td7_top_left_reach_top_left_seed0_0123456789"] == {"model.pt", "curve.csv"}
     assert listing["fb_seed0_0123456789"] == {"checkpoint.pt", "model_60000.pt", "curve.csv"}
+
+
+def test_prune_folder_deletes_only_what_keep_does_not_name(tmp_path):
+    folder = tmp_path / "points"
+    folder.mkdir()
+    for name in ("a.json", "b.json", "old.json"):
+        (folder / name).write_text(name)
+    (folder / "sub").mkdir()  # folders are left alone
+    gone = store.prune_folder(folder, [folder / "a.json", str(folder / "b.json")])
+    assert gone == [folder / "old.json"]
+    assert sorted(f.name for f in folder.iterdir()) == ["a.json", "b.json", "sub"]
+    assert store.prune_folder(folder, [folder / "a.json", folder / "b.json"]) == []
+    with pytest.raises(FileNotFoundError, match="no such folder"):
+        store.prune_folder(tmp_path / "missing", [])
