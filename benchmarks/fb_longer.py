@@ -5,7 +5,7 @@ the same configuration (exactly what raising `fb.num_steps` would do), printing 
 of every periodic evaluation (`evaluation.curve_rollouts` episodes per task) and, at the end, the IQM over
 `evaluation.rollouts` episodes. The committed stages are left alone.
 
-    python benchmarks/fb_longer.py --steps 200000 --out /tmp/fb_longer
+    python benchmarks/fb_longer.py --steps 200000 --out logs/fb_longer
 """
 
 import argparse

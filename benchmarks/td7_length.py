@@ -4,8 +4,10 @@
     python benchmarks/td7_length.py --partial top_left/reach_top_left/2=logs/probe.log   # a run cut short
 
 Each input is one `benchmarks/td7_probe.py` record (default `td7` settings, `--steps` above the stage's
-96k, the stage's seed), written while it trained or at its end. Its first 96k updates repeat the stored
-oracle's (same settings, data and seed), so the question is only what the second half adds. For each
+96k, the stage's seed), written at its end. It trains from scratch with the same settings, data and seed as
+the stored oracle, but its curve is an independent sample, not a repeat: the stored oracles were trained in
+the stage's folders (checkpoints every 8k, evaluations every 4k) under an earlier snapshot of the training
+code, and the column `first_96k_repeats_stage` says whether the shared evaluations agree. For each
 record: the stored oracle's IQM (`results/td7_seeds.csv`, 10 rollouts), the probe's final IQM, both over
 the planner (`results/table1.csv`), the mean return of each curve's last quarter and `evaluation.flat_from`
 (first update count from which the curve is flat, within 10 % of the planner). A record that stopped early

@@ -144,7 +144,7 @@ def main() -> None:
             rec["rerun_seconds"][stage], _ = run([dvc, "repro", "--force", "--single-item", stage], clone, log)
         cmp = subprocess.run([str(clone / ".venv/bin/python"), "-m", "cfb_lib.compare"], cwd=clone,
                              capture_output=True, text=True)
-        rec["compare_exit"], rec["compare"] = cmp.returncode, cmp.stdout[-4000:]
+        rec["compare_exit"], rec["compare"] = cmp.returncode, cmp.stdout[-4000:].replace(str(clone), "<clone>")
     add_context(clone / "params.yaml", entry)
     cmd = ([dvc, "repro", *a.targets] if a.runner == "dvc"
            else [str(clone / ".venv/bin/python"), "-m", "cfb_lib.sweep", *a.targets])
