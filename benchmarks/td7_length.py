@@ -96,9 +96,9 @@ def main() -> None:
                      "last_quarter_final": round(quarter(ps, pr), 1),
                      "flat_from": flat if flat is not None else "not flat",
                      "first_96k_repeats_stage": same, "ms_per_update": rec.get("ms_per_update"), "cpu": rec.get("cpu")})
-        ax.plot(cur.step / 1000, cur["return"], color="tab:blue", lw=1.2, marker="o", ms=2, label="stage run (96k)")
+        ax.plot(cur.step / 1000, cur["return"], color="tab:blue", lw=1.2, marker="o", ms=2, label="stored oracle (96k)")
         ax.plot(ps / 1000, pr, color="tab:orange", lw=1.2, marker="s", ms=2.5, ls="--",
-                label=f"longer run ({int(ps.max()) // 1000}k)")
+                label=f"trained afresh to {int(ps.max()) // 1000}k")
         ax.axhline(top, color="k", lw=1, ls="--", label="planner")
         ax.axhline(0.8 * top, color="gray", lw=1, ls=":", label="0.8 x planner")
         note = f"IQM: {stored.iqm:.0f} at 96k" + ("" if final is None else f", {final:.0f} at {int(ps.max()) // 1000}k")
