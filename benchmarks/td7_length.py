@@ -8,7 +8,7 @@ Each input is one `benchmarks/td7_probe.py` record (default `td7` settings, `--s
 the stored oracle, but its curve is an independent sample, not a repeat: the stored oracles were trained in
 the stage's folders (checkpoints every 8k, evaluations every 4k) under an earlier snapshot of the training
 code, and the column `first_96k_repeats_stage` says whether the shared evaluations agree. For each
-record: the stored oracle's IQM (`results/td7_seeds.csv`, 10 rollouts), the probe's final IQM, both over
+record: the stored oracle's IQM, the probe's own IQM at 96k where it took one (`--iqm-at 96000`) (`results/td7_seeds.csv`, 10 rollouts), the probe's final IQM, both over
 the planner (`results/table1.csv`), the mean return of each curve's last quarter and `evaluation.flat_from`
 (first update count from which the curve is flat, within 10 % of the planner). A record that stopped early
 (no `final_iqm`) is drawn and tabled up to its last evaluation. Curves: the stage's (5-episode evaluations
@@ -90,7 +90,9 @@ def main() -> None:
         flat = ev.flat_from(ps, pr, top) if len(ps) >= 4 else None
         rows.append({"context": c, "task": t, "seed": s, "planner": round(top, 1),
                      "iqm_96k": float(stored.iqm), "ratio_96k": round(float(stored.iqm) / top, 2),
-                     "updates": int(ps.max()), "iqm_final": final,
+                     "updates": int(ps.max()),
+                     "iqm_96k_same_run": next((i["iqm"] for i in rec.get("iqms", []) if i["step"] == 96000), None),
+                     "iqm_final": final,
                      "ratio_final": None if final is None else round(final / top, 2),
                      "last_quarter_96k": round(quarter(cur.step.to_numpy(float), cur["return"].to_numpy(float)), 1),
                      "last_quarter_final": round(quarter(ps, pr), 1),

@@ -8,7 +8,9 @@ scratch in a temporary folder on data/datasets/<context>.npz labelled with the t
 the TD7 notebook does for one (context, task). Every `--eval-every` updates: the mean return over
 `evaluation.curve_rollouts` episodes on the notebook's curve spawns; at the end the IQM over
 `evaluation.rollouts` episodes on the evaluation spawns. Writes one JSON record: the settings, ms per update
-(evaluations excluded), the evaluations, the final IQM and the CPU.
+(evaluations excluded), the evaluations, the final IQM and the CPU; the record is rewritten after each evaluation
+(`final_iqm` null, `partial` true), so a run cut short leaves its curve. `--iqm-at 96000` also takes the final
+evaluation's IQM at that update of the same run (`iqms`), to compare two lengths within one run.
 
     python benchmarks/td7_probe.py --stage-run --seed 1 [--steps 8000]
 
@@ -42,14 +44,16 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a td7 setting to change")
     ap.add_argument("--out", default=None, help="the JSON record (required without --stage-run)")
+    ap.add_argument("--iqm-at", type=int, action="append", default=[], metavar="STEP",
+                    help="also the final evaluation's IQM (evaluation.rollouts) at this update (an evaluation step)")
     ap.add_argument("--stage-run", action="store_true", help="train the td7@<seed> stage's oracles in its folders")
     ap.add_argument("--only", action="append", default=[], metavar="CONTEXT/TASK",
                     help="with --stage-run: train only these runs of the stage")
     a = ap.parse_args()
     if not a.stage_run and a.out is None:
         ap.error("--out is required without --stage-run")
-    if a.stage_run and (a.set or a.out or a.eval_every is not None):
-        ap.error("--stage-run trains the stage's own config: --set, --out and --eval-every do not apply")
+    if a.stage_run and (a.set or a.out or a.eval_every is not None or a.iqm_at):
+        ap.error("--stage-run trains the stage's own config: --set, --out, --eval-every and --iqm-at do not apply")
     torch.set_num_threads(a.threads)
     P = config.fill(env=None, td7=None, evaluation=None, contexts=None, train_tasks=None)
     section = config.apply_sets(P["td7"], a.set, "td7")
@@ -70,7 +74,11 @@ def main() -> None:
     if task is None:
         raise SystemExit(f"context {a.context!r} has no task of its own: pass --task")
     arrays = td7_lib.labelled_arrays(data.load_dataset(f"data/datasets/{a.context}.npz"), task, env)
-    evals, eval_seconds = [], [0.0]
+    bad = [s for s in a.iqm_at if s <= 0 or s >= a.steps or s % a.eval_every]
+    if bad:
+        ap.error(f"--iqm-at {bad}: each must be a multiple of --eval-every ({a.eval_every}) below --steps")
+    evals, iqms, eval_seconds = [], [], [0.0]
+    head = {"context": a.context, "task": task, "set": a.set, "steps": a.steps, "seed": a.seed, "threads": a.threads}
 
     def eval_fn(agent, step):
         t0 = time.perf_counter()
@@ -78,7 +86,15 @@ def main() -> None:
                         evc.eval_seed + 1_000_000, env.reward, env.dense_margin)
         evals.append({"step": step, "return": round(float(np.mean(r)), 1)})
         print(evals[-1], flush=True)
+        if step in a.iqm_at:  # the final evaluation's protocol, at an intermediate update of the same run
+            f = ev.evaluate(td7_lib.make_policy(agent), contexts[a.context], task, evc.rollouts, evc.eval_seed,
+                            env.reward, env.dense_margin)
+            iqms.append({"step": step, "iqm": round(float(ev.iqm(f)), 1)})
+            print(iqms[-1], flush=True)
         eval_seconds[0] += time.perf_counter() - t0
+        # a record so far, so that a run cut short leaves its curve (final_iqm None)
+        common.write_json(a.out, {**head, "evaluations": evals, "iqms": iqms, "final_iqm": None, "partial": True,
+                                  **common.machine_info()})
         return {"return": float(np.mean(r))}
 
     t0 = time.perf_counter()
@@ -87,10 +103,9 @@ def main() -> None:
     seconds = time.perf_counter() - t0
     final = ev.evaluate(td7_lib.make_policy(agent), contexts[a.context], task, evc.rollouts, evc.eval_seed,
                         env.reward, env.dense_margin)
-    record = {"context": a.context, "task": task, "set": a.set, "steps": a.steps, "seed": a.seed,
-              "threads": a.threads, "ms_per_update": round(1e3 * (seconds - eval_seconds[0]) / a.steps, 1),
-              "wall_seconds": round(seconds, 1), "evaluations": evals, "final_iqm": round(float(ev.iqm(final)), 1),
-              **common.machine_info()}
+    record = {**head, "ms_per_update": round(1e3 * (seconds - eval_seconds[0]) / a.steps, 1),
+              "wall_seconds": round(seconds, 1), "evaluations": evals, "iqms": iqms,
+              "final_iqm": round(float(ev.iqm(final)), 1), **common.machine_info()}
     print(record, flush=True)
     common.write_json(a.out, record)
 
