@@ -9,7 +9,8 @@ the stored oracle, but its curve is an independent sample, not a repeat: the sto
 the stage's folders (checkpoints every 8k, evaluations every 4k) under an earlier snapshot of the training
 code, and the column `first_96k_repeats_stage` says whether the shared evaluations agree. For each
 record: the stored oracle's IQM, the probe's own IQM at 96k where it took one (`--iqm-at 96000`) (`results/td7_seeds.csv`, 10 rollouts), the probe's final IQM, both over
-the planner (`results/table1.csv`), the mean return of each curve's last quarter and `evaluation.flat_from`
+the planner (`results/table1.csv`), the mean return of each curve's last quarter (and of the probe's own
+72k–96k window, so that the change from 96k to its end is read within one run) and `evaluation.flat_from`
 (first update count from which the curve is flat, within 10 % of the planner). A record that stopped early
 (no `final_iqm`) is drawn and tabled up to its last evaluation. Curves: the stage's (5-episode evaluations
 every 4k, `metrics/td7/seed<s>_curves.csv`) and the probe's, one panel per record, to figures/<figure>.png/.pdf.
@@ -96,6 +97,9 @@ def main() -> None:
                      "ratio_final": None if final is None else round(final / top, 2),
                      "last_quarter_96k": round(quarter(cur.step.to_numpy(float), cur["return"].to_numpy(float)), 1),
                      "last_quarter_final": round(quarter(ps, pr), 1),
+                     # the same 72k-96k window of the probe's own curve: the within-run change from 96k on
+                     "probe_72k_96k": round(float(np.mean(pr[(ps > 72000) & (ps <= 96000)])), 1)
+                     if np.any((ps > 72000) & (ps <= 96000)) else None,
                      "flat_from": flat if flat is not None else "not flat",
                      "first_96k_repeats_stage": same, "ms_per_update": rec.get("ms_per_update"), "cpu": rec.get("cpu")})
         ax.plot(cur.step / 1000, cur["return"], color="tab:blue", lw=1.2, marker="o", ms=2, label="stored oracle (96k)")
