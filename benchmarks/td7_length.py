@@ -76,7 +76,12 @@ def main() -> None:
     if not recs:
         ap.error("give at least one record or --partial")
     rows = []
-    fig, axes = plt.subplots(1, len(recs), figsize=(4.4 * len(recs), 3.3), squeeze=False)
+    recs.sort(key=lambda r: (r["context"], r["task"], int(r["seed"])))
+    ncols = min(4, len(recs))
+    nrows = -(-len(recs) // ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(4.4 * ncols, 3.3 * nrows + 0.4), squeeze=False)
+    for ax in axes.flat[len(recs):]:
+        ax.set_visible(False)
     for ax, rec in zip(axes.flat, recs):
         c, t, s = rec["context"], rec["task"], int(rec["seed"])
         top = planner[(c, t)]
@@ -104,18 +109,21 @@ def main() -> None:
                      "first_96k_repeats_stage": same, "ms_per_update": rec.get("ms_per_update"), "cpu": rec.get("cpu")})
         ax.plot(cur.step / 1000, cur["return"], color="tab:blue", lw=1.2, marker="o", ms=2, label="stored oracle (96k)")
         ax.plot(ps / 1000, pr, color="tab:orange", lw=1.2, marker="s", ms=2.5, ls="--",
-                label=f"trained afresh to {int(ps.max()) // 1000}k")
+                label="trained afresh, same settings and seed")
         ax.axhline(top, color="k", lw=1, ls="--", label="planner")
         ax.axhline(0.8 * top, color="gray", lw=1, ls=":", label="0.8 x planner")
-        note = f"IQM: {stored.iqm:.0f} at 96k" + ("" if final is None else f", {final:.0f} at {int(ps.max()) // 1000}k")
+        same96 = rows[-1]["iqm_96k_same_run"]
+        note = (f"IQM: stored {stored.iqm:.0f}; afresh " + ("" if same96 is None else f"{same96:.0f} at 96k, ")
+                + ("cut short" if final is None else f"{final:.0f} at {int(ps.max()) // 1000}k"))
         ax.set_title(f"{plots.context_title(c)}: {t.replace('_', ' ')}, seed {s}\n{note}", fontsize=9)
         ax.set_xlabel("updates (thousands)")
         ax.set_ylabel("return (5 episodes)")
         ax.set_ylim(-20, 1000)
+        ax.set_xlim(0, 200)
     handles, labels = axes.flat[0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="lower center", ncol=4, frameon=False, fontsize=8)
     fig.suptitle("Offline TD7 trained twice as long (default settings)", y=1.0)
-    fig.tight_layout(rect=(0, 0.08, 1, 1))
+    fig.tight_layout(rect=(0, 0.1 / nrows, 1, 1))
     df = pd.DataFrame(rows)
     Path(a.csv).parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(a.csv).with_suffix(".csv.tmp")
