@@ -80,6 +80,12 @@ def main() -> None:
     evals, iqms, eval_seconds = [], [], [0.0]
     head = {"context": a.context, "task": task, "set": a.set, "steps": a.steps, "seed": a.seed, "threads": a.threads}
 
+    def final_iqm(agent) -> float:
+        """The final evaluation's protocol: IQM over `evaluation.rollouts` episodes on the evaluation spawns."""
+        r = ev.evaluate(td7_lib.make_policy(agent), contexts[a.context], task, evc.rollouts, evc.eval_seed,
+                        env.reward, env.dense_margin)
+        return round(float(ev.iqm(r)), 1)
+
     def eval_fn(agent, step):
         t0 = time.perf_counter()
         r = ev.evaluate(td7_lib.make_policy(agent), contexts[a.context], task, evc.curve_rollouts,
@@ -87,9 +93,7 @@ def main() -> None:
         evals.append({"step": step, "return": round(float(np.mean(r)), 1)})
         print(evals[-1], flush=True)
         if step in a.iqm_at:  # the final evaluation's protocol, at an intermediate update of the same run
-            f = ev.evaluate(td7_lib.make_policy(agent), contexts[a.context], task, evc.rollouts, evc.eval_seed,
-                            env.reward, env.dense_margin)
-            iqms.append({"step": step, "iqm": round(float(ev.iqm(f)), 1)})
+            iqms.append({"step": step, "iqm": final_iqm(agent)})
             print(iqms[-1], flush=True)
         eval_seconds[0] += time.perf_counter() - t0
         # a record so far, so that a run cut short leaves its curve (final_iqm None)
@@ -101,11 +105,9 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         agent = td7_lib.train(cfg, arrays, tmp, eval_fn=eval_fn, progress=False)
     seconds = time.perf_counter() - t0
-    final = ev.evaluate(td7_lib.make_policy(agent), contexts[a.context], task, evc.rollouts, evc.eval_seed,
-                        env.reward, env.dense_margin)
     record = {**head, "ms_per_update": round(1e3 * (seconds - eval_seconds[0]) / a.steps, 1),
               "wall_seconds": round(seconds, 1), "evaluations": evals, "iqms": iqms,
-              "final_iqm": round(float(ev.iqm(final)), 1), **common.machine_info()}
+              "final_iqm": final_iqm(agent), **common.machine_info()}
     print(record, flush=True)
     common.write_json(a.out, record)
 
