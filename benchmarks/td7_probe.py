@@ -17,8 +17,15 @@ evaluation's IQM at that update of the same run (`iqms`), to compare two lengths
 With `--stage-run`, the oracles of the `td7@<seed>` stage (its config, order, evaluations and checkpoint
 folders, notebooks/05_td7_oracle.py) are trained one after the other, each up to `--steps` updates or to
 its end when `--steps` is left out. So a seed can be trained in pieces beside other work, and a later
-`dvc repro` of that stage resumes or just loads them. `--out`, `--set` and `--eval-every` do not apply.
+`dvc repro` of that stage resumes or just loads them. `--out`, `--eval-every` and `--iqm-at` do not apply.
 `--only top_middle/reach_top_right` (repeatable) trains only those (context, task) runs of the stage.
+
+    python benchmarks/td7_probe.py --stage-run --seed 0 --set num_steps=192000 --root data/study/td7_192k
+
+`--root` puts the stage's run folders (same names: the folder key leaves out `num_steps`) under another
+folder. There, and only there, `--set`
+applies: a longer column is trained beside the committed one without touching it, and its finished
+folders are later copied into `data/checkpoints/` for the stage to load (docs/td7_study.md).
 """
 
 from __future__ import annotations
@@ -26,12 +33,16 @@ from __future__ import annotations
 import argparse
 import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
 
 from cfb_lib import common, config, data, envs, evaluation as ev
 from cfb_lib import td7 as td7_lib
+
+STAGE_ROOT = "data/checkpoints"
+"""where the td7 stage's run folders are (td7.stage_run_dir's default)"""
 
 
 def main() -> None:
@@ -49,18 +60,25 @@ def main() -> None:
     ap.add_argument("--stage-run", action="store_true", help="train the td7@<seed> stage's oracles in its folders")
     ap.add_argument("--only", action="append", default=[], metavar="CONTEXT/TASK",
                     help="with --stage-run: train only these runs of the stage")
+    ap.add_argument("--root", default=STAGE_ROOT,
+                    help=f"with --stage-run: the folder of the run folders (default {STAGE_ROOT}, the stage's)")
     a = ap.parse_args()
     if not a.stage_run and a.out is None:
         ap.error("--out is required without --stage-run")
-    if a.stage_run and (a.set or a.out or a.eval_every is not None or a.iqm_at):
-        ap.error("--stage-run trains the stage's own config: --set, --out, --eval-every and --iqm-at do not apply")
+    if a.stage_run and (a.out or a.eval_every is not None or a.iqm_at):
+        ap.error("--stage-run keeps the stage's records and evaluations: --out, --eval-every and --iqm-at do not apply")
+    if a.stage_run and a.set and Path(a.root).resolve() == Path(STAGE_ROOT).resolve():
+        ap.error(f"--set with --stage-run needs --root other than {STAGE_ROOT}: the stage's folders hold "
+                 "its committed oracles")
+    if not a.stage_run and a.root != STAGE_ROOT:
+        ap.error("--root applies only with --stage-run")
     torch.set_num_threads(a.threads)
     P = config.fill(env=None, td7=None, evaluation=None, contexts=None, train_tasks=None)
     section = config.apply_sets(P["td7"], a.set, "td7")
     env = config.from_dict(ev.EnvConfig, P["env"], "env")
     evc = config.from_dict(ev.EvalConfig, P["evaluation"], "evaluation")
     if a.stage_run:
-        stage_run(P, env, evc, a.seed, a.steps, a.only)
+        stage_run({**P, "td7": section}, env, evc, a.seed, a.steps, a.only, a.root)
         return
     a.steps = 16000 if a.steps is None else a.steps
     a.eval_every = 2000 if a.eval_every is None else a.eval_every
@@ -112,8 +130,10 @@ def main() -> None:
     common.write_json(a.out, record)
 
 
-def stage_run(P: dict, env, evc, seed: int, steps: int | None, only: list[str] = ()) -> None:
-    """Train the oracles of stage td7@<seed> with the notebook's runs, folders and curve evaluation."""
+def stage_run(P: dict, env, evc, seed: int, steps: int | None, only: list[str] = (),
+              root: str = STAGE_ROOT) -> None:
+    """Train the oracles of stage td7@<seed> with the notebook's runs, folders (under `root`) and curve
+    evaluation, with `P["td7"]` as their settings."""
     cfg = config.from_dict(td7_lib.TD7Config, {**P["td7"], "seed": seed}, "td7")
     contexts = envs.load_contexts({"contexts": P["contexts"]})
     runs = td7_lib.stage_runs(contexts, envs.parse_train_tasks(P["train_tasks"]))
@@ -124,7 +144,7 @@ def stage_run(P: dict, env, evc, seed: int, steps: int | None, only: list[str] =
         if only and f"{ctx_name}/{task}" not in only:
             continue
         arrays = td7_lib.labelled_arrays(data.load_dataset(f"data/datasets/{ctx_name}.npz"), task, env)
-        run_dir = td7_lib.stage_run_dir(cfg, ctx_name, task, arrays)
+        run_dir = td7_lib.stage_run_dir(cfg, ctx_name, task, arrays, root)
         stop = cfg.num_steps if steps is None else min(steps, cfg.num_steps)
         t0 = time.perf_counter()
         eval_fn = ev.curve_eval(td7_lib.make_policy, contexts[ctx_name], task, env, evc)
