@@ -1,0 +1,137 @@
+"""The TD7 column trained to 192k updates beside the committed 96k one, against it, cell by cell.
+
+    python benchmarks/td7_column.py [--root data/study/td7_192k] [--steps 192000] [--logs logs/td7_192k/*.log]
+
+The column is the td7 stages' own runs (`benchmarks/td7_probe.py --stage-run --set num_steps=192000 --root
+data/study/td7_192k`): the same settings, data, seeds, folder names, checkpoints (every 8k) and curve
+evaluations (5 episodes every 4k) as the committed oracles, only longer. Its first 96k updates therefore
+repeat the committed oracle's run when the training code and CPU give the same bits; the column
+`repeats_96k` checks that on the logged losses (every 1k updates), so that the 96k → 192k change is read within
+one run. For each (seed, context, task) of the td7 stages: the committed oracle's IQM (`results/td7_seeds.csv`,
+10 rollouts at 96k), the 192k oracle's IQM with the same protocol (its `model.pt`, evaluated here), both over
+the planner (`results/table1.csv`), the mean curve return over 48k–96k and over 144k–192k, and
+`evaluation.flat_from` (first update count from which the curve is flat, within 10 % of the planner). A run
+still training is drawn and tabled up to its last evaluation (`updates` < 192k). Minutes per oracle come from
+the trainer's logs (`--logs`). Writes results/td7_192k.csv and figures/td7_192k.png/.pdf (one row per seed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+from pathlib import Path
+
+import matplotlib.pyplot as plt
+import numpy as np
+import pandas as pd
+
+from cfb_lib import common, config, data, envs, evaluation as ev, plots
+from cfb_lib import td7 as td7_lib
+
+LINE = re.compile(r"^(\S+)/(\S+): (\d+) of (\d+) updates in (\S+) \(([\d.]+) min this call\)")
+"""what `td7_probe.py --stage-run` prints when an oracle's call ends"""
+
+
+def minutes_from_logs(paths: list[str]) -> dict[str, float]:
+    """Run folder name -> minutes of the calls that trained it (summed over calls), from the trainer's logs."""
+    out: dict[str, float] = {}
+    for p in paths:
+        for line in Path(p).read_text().splitlines():
+            m = LINE.match(line)
+            if m:
+                name = Path(m.group(5)).name
+                out[name] = out.get(name, 0.0) + float(m.group(6))
+    return out
+
+
+def window_mean(steps: np.ndarray, rets: np.ndarray, lo: int, hi: int) -> float | None:
+    sel = (steps > lo) & (steps <= hi)
+    return round(float(rets[sel].mean()), 1) if sel.any() else None
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--root", default="data/study/td7_192k")
+    ap.add_argument("--steps", type=int, default=192000, help="the column's num_steps")
+    ap.add_argument("--logs", nargs="*", default=[])
+    ap.add_argument("--figure", default="td7_192k")
+    ap.add_argument("--csv", default="results/td7_192k.csv")
+    a = ap.parse_args()
+    P = config.fill(env=None, td7=None, evaluation=None, contexts=None, train_tasks=None, seeds=None)
+    env = config.from_dict(ev.EnvConfig, P["env"], "env")
+    evc = config.from_dict(ev.EvalConfig, P["evaluation"], "evaluation")
+    contexts = envs.load_contexts({"contexts": P["contexts"]})
+    runs = td7_lib.stage_runs(contexts, envs.parse_train_tasks(P["train_tasks"]))
+    t1 = pd.read_csv("results/table1.csv")
+    planner = {(r.context, r.task): r.iqm for r in t1[t1.method == "planner"].itertuples()}
+    stored = pd.read_csv("results/td7_seeds.csv").set_index(["context", "task", "seed"])
+    minutes = minutes_from_logs(a.logs)
+    seeds = list(P["seeds"])
+    fig, axes = plt.subplots(len(seeds), len(runs), figsize=(3.3 * len(runs), 2.7 * len(seeds) + 0.5), squeeze=False)
+    rows = []
+    arrays_of = {}
+    for i, seed in enumerate(seeds):
+        cfg = config.from_dict(td7_lib.TD7Config, {**P["td7"], "seed": seed, "num_steps": a.steps}, "td7")
+        stage = pd.read_csv(f"metrics/td7/seed{seed}_curves.csv")
+        for j, (c, t) in enumerate(runs):
+            ax = axes[i, j]
+            if (c, t) not in arrays_of:
+                arrays_of[(c, t)] = td7_lib.labelled_arrays(data.load_dataset(f"data/datasets/{c}.npz"), t, env)
+            run_dir = td7_lib.stage_run_dir(cfg, c, t, arrays_of[(c, t)], a.root)
+            top = planner[(c, t)]
+            old = stage[(stage.context == c) & (stage.task == t)].set_index("step")
+            ax.axhline(top, color="k", lw=1, ls="--", label="planner")
+            ax.axhline(0.8 * top, color="gray", lw=1, ls=":", label="0.8 x planner")
+            ev_old = old.dropna(subset=["return"])
+            ax.plot(ev_old.index / 1000, ev_old["return"], color="tab:blue", lw=1.6, label="committed oracle (96k)")
+            ax.set_title(f"{plots.context_title(c)}: {t.replace('reach_', '').replace('_', ' ')}, s{seed}", fontsize=9)
+            ax.set_ylim(-20, 1000)
+            ax.set_xlim(0, a.steps / 1000 * 1.04)
+            ax.axvline(96, color="gray", lw=0.6)
+            if i == len(seeds) - 1:
+                ax.set_xlabel("updates (thousands)")
+            if j == 0:
+                ax.set_ylabel("return (5 episodes)")
+            base = float(stored.loc[(c, t, seed), "iqm"])
+            curve_path = run_dir / "curve.csv"
+            if not curve_path.exists():
+                ax.set_title(ax.get_title() + f"\nIQM {base:.0f} at 96k; 192k not started", fontsize=9)
+                continue
+            cur = pd.read_csv(curve_path).set_index("step")
+            both = cur.index.intersection(old.index)
+            both = both[both <= 96000]
+            repeats = bool(len(both)) and bool((cur.loc[both, "critic_loss"] == old.loc[both, "critic_loss"]).all())
+            evals = cur.dropna(subset=["return"]) if "return" in cur else cur.iloc[:0]
+            s_, r_ = evals.index.to_numpy(float), evals["return"].to_numpy(float) if len(evals) else np.zeros(0)
+            done = (run_dir / "model.pt").exists() and int(cur.index.max()) >= a.steps
+            iqm = None
+            if done:
+                agent = td7_lib.load_agent(run_dir / "model.pt", "cpu")
+                r = ev.evaluate(td7_lib.make_policy(agent), contexts[c], t, evc.rollouts, evc.eval_seed,
+                                env.reward, env.dense_margin)
+                iqm = round(float(ev.iqm(r)), 1)
+            flat = ev.flat_from(s_, r_, top) if done else None
+            rows.append({"context": c, "task": t, "seed": seed, "planner": round(top, 1), "iqm_96k": base,
+                         "ratio_96k": round(base / top, 2), "updates": int(cur.index.max()), "iqm_192k": iqm,
+                         "ratio_192k": None if iqm is None else round(iqm / top, 2),
+                         "curve_48k_96k": window_mean(s_, r_, 48000, 96000),
+                         "curve_144k_192k": window_mean(s_, r_, 144000, 192000),
+                         "flat_from": flat if flat is not None else ("not flat" if done else "running"),
+                         "repeats_96k": repeats, "minutes": minutes.get(run_dir.name), "folder": run_dir.name})
+            ax.plot(s_ / 1000, r_, color="tab:orange", lw=1.1, ls="--", label="same run to 192k")
+            note = f"IQM {base:.0f} at 96k, " + (f"{iqm:.0f} at 192k" if done else f"running ({int(cur.index.max()) // 1000}k)")
+            ax.set_title(ax.get_title() + "\n" + note, fontsize=9)
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=4, frameon=False, fontsize=9)
+    fig.suptitle(f"Offline TD7: the committed 96k oracles and the same runs continued to {a.steps // 1000}k", y=1.0)
+    fig.tight_layout(rect=(0, 0.04, 1, 1))
+    df = pd.DataFrame(rows)
+    Path(a.csv).parent.mkdir(parents=True, exist_ok=True)
+    common.atomic_write_text(a.csv, df.to_csv(index=False))
+    print(df.drop(columns="folder").to_markdown(index=False))
+    for p in plots.savefig(fig, a.figure):
+        print("wrote", p)
+
+
+if __name__ == "__main__":
+    main()
