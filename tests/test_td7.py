@@ -676,3 +676,25 @@ def test_labelled_arrays_use_the_task_reward():
     expected = envs.reward("reach_top_left", obs, act, env.reward, env.dense_margin).astype(np.float32)
     assert expected.max() > 0  # some labels near the target, so the check sees non-zero rewards
     np.testing.assert_array_equal(out["reward"], expected)
+
+
+def test_probe_trains_other_settings_only_outside_the_stage_folders(tmp_path):
+    """`td7_probe.py --stage-run --set` would put a longer run in the committed oracles' folders (their key leaves
+    out num_steps): it must name --root and refuse; --root without --stage-run is refused too. Run in an
+    empty folder with the repository's params.yaml, so that a broken check fails on the missing data, not by
+    training in the repository's folders."""
+    import os
+    import shutil
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    shutil.copy(repo / "params.yaml", tmp_path / "params.yaml")
+    env = {**os.environ, "PYTHONPATH": str(repo)}
+    for args, words in ((["--stage-run", "--set", "num_steps=192000"], "--root other than data/checkpoints"),
+                        (["--stage-run", "--set", "num_steps=10", "--root", "./data/checkpoints"], "--root other"),
+                        (["--root", "elsewhere", "--out", "x.json"], "--root applies only with --stage-run")):
+        p = subprocess.run([sys.executable, str(repo / "benchmarks/td7_probe.py"), *args], cwd=tmp_path, env=env,
+                           capture_output=True, text=True, timeout=120)
+        assert p.returncode == 2 and words in p.stderr, (args, p.stderr)
