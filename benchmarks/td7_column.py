@@ -13,12 +13,20 @@ the planner (`results/table1.csv`), the mean curve return over 48k–96k and ove
 `evaluation.flat_from` (first update count from which the curve is flat, within 10 % of the planner). A run
 still training is drawn and tabled up to its last evaluation (`updates` < 192k). Minutes per oracle come from
 the trainer's logs (`--logs`). Writes results/td7_192k.csv and figures/td7_192k.png/.pdf (one row per seed).
+
+    python benchmarks/td7_column.py --install
+
+Once every oracle of the column is finished: copies each folder's `model.pt` and `curve.csv` into the stage's
+folder of the same name under `data/checkpoints/` (where the committed 96k oracle was), after checking that
+each model is the finished oracle of its folder with `--steps` updates and the column's config, and prints the commands that make it the committed
+column (`td7.num_steps` in params.yaml, `store track`, `dvc repro` of the td7 stages and what reads them).
 """
 
 from __future__ import annotations
 
 import argparse
 import re
+import shutil
 from pathlib import Path
 
 import matplotlib.pyplot as plt
@@ -49,6 +57,28 @@ def window_mean(steps: np.ndarray, rets: np.ndarray, lo: int, hi: int) -> float 
     return round(float(rets[sel].mean()), 1) if sel.any() else None
 
 
+def install(runs: list[tuple[td7_lib.TD7Config, Path]], stage_root: str = "data/checkpoints") -> list[Path]:
+    """Copy the column's finished oracles (`model.pt`, `curve.csv`) into the stage folders of the same name.
+
+    Each (config, folder) must hold the oracle `td7.finished_oracle` accepts for that config (its folder's key,
+    the config, `num_steps` updates); otherwise nothing is copied."""
+    bad = [f"{d}: no finished oracle of {cfg.num_steps} updates with the column's config"
+           for cfg, d in runs if td7_lib.finished_oracle(cfg, d, "cpu") is None]
+    if bad:
+        raise SystemExit("not installed, the column is not finished:\n  " + "\n  ".join(bad))
+    folders = [d for _, d in runs]
+    out = []
+    for d in folders:
+        dest = Path(stage_root) / d.name
+        dest.mkdir(parents=True, exist_ok=True)
+        for name in ("model.pt", "curve.csv"):
+            tmp = dest / f".{name}.tmp"
+            shutil.copyfile(d / name, tmp)
+            tmp.replace(dest / name)  # atomic: the folder holds the old file or the new one, never half of one
+        out.append(dest)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--root", default="data/study/td7_192k")
@@ -56,6 +86,7 @@ def main() -> None:
     ap.add_argument("--logs", nargs="*", default=[])
     ap.add_argument("--figure", default="td7_192k")
     ap.add_argument("--csv", default="results/td7_192k.csv")
+    ap.add_argument("--install", action="store_true", help="copy the finished column into the stage folders")
     a = ap.parse_args()
     P = config.fill(env=None, td7=None, evaluation=None, contexts=None, train_tasks=None, seeds=None)
     env = config.from_dict(ev.EnvConfig, P["env"], "env")
@@ -67,6 +98,19 @@ def main() -> None:
     stored = pd.read_csv("results/td7_seeds.csv").set_index(["context", "task", "seed"])
     minutes = minutes_from_logs(a.logs)
     seeds = list(P["seeds"])
+    if a.install:
+        folders = []
+        for seed in seeds:
+            cfg = config.from_dict(td7_lib.TD7Config, {**P["td7"], "seed": seed, "num_steps": a.steps}, "td7")
+            for c, t in runs:
+                arrays = td7_lib.labelled_arrays(data.load_dataset(f"data/datasets/{c}.npz"), t, env)
+                folders.append((cfg, td7_lib.stage_run_dir(cfg, c, t, arrays, a.root)))
+        for d in install(folders):
+            print("installed", d)
+        print(f"next: td7.num_steps: {a.steps} in params.yaml, then\n"
+              "  .venv/bin/python -m cfb_lib.store track data/checkpoints/td7_*_seed[0-9]_??????????\n"
+              "  .venv/bin/dvc repro  # td7@<seed>, dataset_size, results\n  make store")
+        return
     fig, axes = plt.subplots(len(seeds), len(runs), figsize=(3.3 * len(runs), 2.7 * len(seeds) + 0.5), squeeze=False)
     rows = []
     arrays_of = {}
