@@ -105,7 +105,7 @@ def smoke_repo(tmp_path_factory):
     subprocess.run([".venv/bin/python", "-m", "cfb_lib.config", "smoke"], cwd=full, check=True, env=env)
     # the stored training and study state of the default run (checkpoint and study folders as .dvc files) is
     # not part of a smoke run: without its objects in this copy's cache, `dvc status` would list it as missing
-    for tracked in [*(full / "data/checkpoints").glob("*.dvc"), *(full / "data/study").glob("*.dvc")]:
+    for tracked in [*(full / "data/checkpoints").glob("*.dvc"), *(full / "data/study").rglob("*.dvc")]:
         tracked.unlink()
     serial = tmp_path_factory.mktemp("smoke_serial") / "repo"
     shutil.copytree(full, serial, symlinks=True)
