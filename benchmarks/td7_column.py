@@ -6,7 +6,8 @@ The column is the td7 stages' own runs (`benchmarks/td7_probe.py --stage-run --s
 data/study/td7_192k`): the same settings, data, seeds, folder names, checkpoints (every 8k) and curve
 evaluations (5 episodes every 4k) as the committed oracles, only longer. Its first 96k updates therefore
 repeat the committed oracle's run when the training code and CPU give the same bits; the column
-`repeats_96k` checks that on the logged losses (every 1k updates), so that the 96k → 192k change is read within
+`repeats_96k` checks that on the logged losses (every 1k updates, exactly, against the committed folder's
+`curve.csv`), so that the 96k → 192k change is read within
 one run. For each (seed, context, task) of the td7 stages: the committed oracle's IQM (`results/td7_seeds.csv`,
 10 rollouts at 96k), the 192k oracle's IQM with the same protocol (its `model.pt`, evaluated here), both over
 the planner (`results/table1.csv`), the mean curve return over 48k–96k and over 144k–192k, and
@@ -79,6 +80,15 @@ def install(runs: list[tuple[td7_lib.TD7Config, Path]], stage_root: str = "data/
     return out
 
 
+def column_runs(P: dict, env, runs: list[tuple[str, str]], steps: int, root: str):
+    """(seed, context, task, config, folder) of every oracle of the column; each dataset is labelled once."""
+    arrays = {(c, t): td7_lib.labelled_arrays(data.load_dataset(f"data/datasets/{c}.npz"), t, env) for c, t in runs}
+    for seed in P["seeds"]:
+        cfg = config.from_dict(td7_lib.TD7Config, {**P["td7"], "seed": seed, "num_steps": steps}, "td7")
+        for c, t in runs:
+            yield seed, c, t, cfg, td7_lib.stage_run_dir(cfg, c, t, arrays[(c, t)], root)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--root", default="data/study/td7_192k")
@@ -99,12 +109,7 @@ def main() -> None:
     minutes = minutes_from_logs(a.logs)
     seeds = list(P["seeds"])
     if a.install:
-        folders = []
-        for seed in seeds:
-            cfg = config.from_dict(td7_lib.TD7Config, {**P["td7"], "seed": seed, "num_steps": a.steps}, "td7")
-            for c, t in runs:
-                arrays = td7_lib.labelled_arrays(data.load_dataset(f"data/datasets/{c}.npz"), t, env)
-                folders.append((cfg, td7_lib.stage_run_dir(cfg, c, t, arrays, a.root)))
+        folders = [(cfg, d) for _, _, _, cfg, d in column_runs(P, env, runs, a.steps, a.root)]
         for d in install(folders):
             print("installed", d)
         print(f"next: td7.num_steps: {a.steps} in params.yaml, then\n"
@@ -113,58 +118,56 @@ def main() -> None:
         return
     fig, axes = plt.subplots(len(seeds), len(runs), figsize=(3.3 * len(runs), 2.7 * len(seeds) + 0.5), squeeze=False)
     rows = []
-    arrays_of = {}
-    for i, seed in enumerate(seeds):
-        cfg = config.from_dict(td7_lib.TD7Config, {**P["td7"], "seed": seed, "num_steps": a.steps}, "td7")
-        stage = pd.read_csv(f"metrics/td7/seed{seed}_curves.csv")
-        for j, (c, t) in enumerate(runs):
-            ax = axes[i, j]
-            if (c, t) not in arrays_of:
-                arrays_of[(c, t)] = td7_lib.labelled_arrays(data.load_dataset(f"data/datasets/{c}.npz"), t, env)
-            run_dir = td7_lib.stage_run_dir(cfg, c, t, arrays_of[(c, t)], a.root)
-            top = planner[(c, t)]
-            old = stage[(stage.context == c) & (stage.task == t)].set_index("step")
-            ax.axhline(top, color="k", lw=1, ls="--", label="planner")
-            ax.axhline(0.8 * top, color="gray", lw=1, ls=":", label="0.8 x planner")
-            ev_old = old.dropna(subset=["return"])
-            ax.plot(ev_old.index / 1000, ev_old["return"], color="tab:blue", lw=1.6, label="committed oracle (96k)")
-            ax.set_title(f"{plots.context_title(c)}: {t.replace('reach_', '').replace('_', ' ')}, s{seed}", fontsize=9)
-            ax.set_ylim(-20, 1000)
-            ax.set_xlim(0, a.steps / 1000 * 1.04)
-            ax.axvline(96, color="gray", lw=0.6)
-            if i == len(seeds) - 1:
-                ax.set_xlabel("updates (thousands)")
-            if j == 0:
-                ax.set_ylabel("return (5 episodes)")
-            base = float(stored.loc[(c, t, seed), "iqm"])
-            curve_path = run_dir / "curve.csv"
-            if not curve_path.exists():
-                ax.set_title(ax.get_title() + f"\nIQM {base:.0f} at 96k; 192k not started", fontsize=9)
-                continue
-            cur = pd.read_csv(curve_path).set_index("step")
-            both = cur.index.intersection(old.index)
-            both = both[both <= 96000]
-            repeats = bool(len(both)) and bool((cur.loc[both, "critic_loss"] == old.loc[both, "critic_loss"]).all())
-            evals = cur.dropna(subset=["return"]) if "return" in cur else cur.iloc[:0]
-            s_, r_ = evals.index.to_numpy(float), evals["return"].to_numpy(float) if len(evals) else np.zeros(0)
-            done = (run_dir / "model.pt").exists() and int(cur.index.max()) >= a.steps
-            iqm = None
-            if done:
-                agent = td7_lib.load_agent(run_dir / "model.pt", "cpu")
-                r = ev.evaluate(td7_lib.make_policy(agent), contexts[c], t, evc.rollouts, evc.eval_seed,
-                                env.reward, env.dense_margin)
-                iqm = round(float(ev.iqm(r)), 1)
-            flat = ev.flat_from(s_, r_, top) if done else None
-            rows.append({"context": c, "task": t, "seed": seed, "planner": round(top, 1), "iqm_96k": base,
-                         "ratio_96k": round(base / top, 2), "updates": int(cur.index.max()), "iqm_192k": iqm,
-                         "ratio_192k": None if iqm is None else round(iqm / top, 2),
-                         "curve_48k_96k": window_mean(s_, r_, 48000, 96000),
-                         "curve_144k_192k": window_mean(s_, r_, 144000, 192000),
-                         "flat_from": flat if flat is not None else ("not flat" if done else "running"),
-                         "repeats_96k": repeats, "minutes": minutes.get(run_dir.name), "folder": run_dir.name})
-            ax.plot(s_ / 1000, r_, color="tab:orange", lw=1.1, ls="--", label="same run to 192k")
-            note = f"IQM {base:.0f} at 96k, " + (f"{iqm:.0f} at 192k" if done else f"running ({int(cur.index.max()) // 1000}k)")
-            ax.set_title(ax.get_title() + "\n" + note, fontsize=9)
+    short = int(P["td7"]["num_steps"])  # the committed column's length
+    for seed, c, t, cfg, run_dir in column_runs(P, env, runs, a.steps, a.root):
+        i, j = seeds.index(seed), runs.index((c, t))
+        ax = axes[i, j]
+        top = planner[(c, t)]
+        # the committed oracle's own log (stored with its folder; every float at full precision, unlike the
+        # stage's metrics copy), so that `repeats` is an exact comparison
+        old = pd.read_csv(Path("data/checkpoints") / run_dir.name / "curve.csv", float_precision="round_trip")
+        old = old.set_index("step")
+        ax.axhline(top, color="k", lw=1, ls="--", label="planner")
+        ax.axhline(0.8 * top, color="gray", lw=1, ls=":", label="0.8 x planner")
+        ev_old = old.dropna(subset=["return"])
+        ax.plot(ev_old.index / 1000, ev_old["return"], color="tab:blue", lw=1.6, label="committed oracle (96k)")
+        ax.set_title(f"{plots.context_title(c)}: {t.replace('reach_', '').replace('_', ' ')}, s{seed}", fontsize=9)
+        ax.set_ylim(-20, 1000)
+        ax.set_xlim(0, a.steps / 1000 * 1.04)
+        ax.axvline(short / 1000, color="gray", lw=0.6)
+        if i == len(seeds) - 1:
+            ax.set_xlabel("updates (thousands)")
+        if j == 0:
+            ax.set_ylabel("return (5 episodes)")
+        base = float(stored.loc[(c, t, seed), "iqm"])
+        curve_path = run_dir / "curve.csv"
+        if not curve_path.exists():
+            ax.set_title(ax.get_title() + f"\nIQM {base:.0f} at 96k; 192k not started", fontsize=9)
+            continue
+        cur = pd.read_csv(curve_path, float_precision="round_trip").set_index("step")
+        both = cur.index.intersection(old.index)
+        both = both[both <= short]
+        repeats = bool(len(both)) and bool((cur.loc[both, "critic_loss"] == old.loc[both, "critic_loss"]).all())
+        evals = cur.dropna(subset=["return"]) if "return" in cur else cur.iloc[:0]
+        s_, r_ = evals.index.to_numpy(float), evals["return"].to_numpy(float) if len(evals) else np.zeros(0)
+        done = (run_dir / "model.pt").exists() and int(cur.index.max()) >= a.steps
+        iqm = None
+        if done:
+            agent = td7_lib.load_agent(run_dir / "model.pt", "cpu")
+            r = ev.evaluate(td7_lib.make_policy(agent), contexts[c], t, evc.rollouts, evc.eval_seed,
+                            env.reward, env.dense_margin)
+            iqm = round(float(ev.iqm(r)), 1)
+        flat = ev.flat_from(s_, r_, top) if done else None
+        rows.append({"context": c, "task": t, "seed": seed, "planner": round(top, 1), "iqm_96k": base,
+                     "ratio_96k": round(base / top, 2), "updates": int(cur.index.max()), "iqm_192k": iqm,
+                     "ratio_192k": None if iqm is None else round(iqm / top, 2),
+                     "curve_48k_96k": window_mean(s_, r_, short // 2, short),
+                     "curve_144k_192k": window_mean(s_, r_, 3 * a.steps // 4, a.steps),
+                     "flat_from": flat if flat is not None else ("not flat" if done else "running"),
+                     "repeats_96k": repeats, "minutes": minutes.get(run_dir.name), "folder": run_dir.name})
+        ax.plot(s_ / 1000, r_, color="tab:orange", lw=1.1, ls="--", label="same run to 192k")
+        note = f"IQM {base:.0f} at 96k, " + (f"{iqm:.0f} at 192k" if done else f"running ({int(cur.index.max()) // 1000}k)")
+        ax.set_title(ax.get_title() + "\n" + note, fontsize=9)
     handles, labels = axes[0, 0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="lower center", ncol=4, frameon=False, fontsize=9)
     fig.suptitle(f"Offline TD7: the committed 96k oracles and the same runs continued to {a.steps // 1000}k", y=1.0)
