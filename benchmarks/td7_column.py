@@ -21,6 +21,16 @@ Once every oracle of the column is finished: copies each folder's `model.pt` and
 folder of the same name under `data/checkpoints/` (where the committed 96k oracle was), after checking that
 each model is the finished oracle of its folder with `--steps` updates and the column's config, and prints the commands that make it the committed
 column (`td7.num_steps` in params.yaml, `store track`, `dvc repro` of the td7 stages and what reads them).
+
+    python benchmarks/td7_column.py --save-unfinished     # before a sitting ends, then `make store`
+    python benchmarks/td7_column.py --load-unfinished     # on the next machine, after `make restore`
+
+A column oracle's training state (`checkpoint.pt`, 6 MB) is not stored with its finished folder
+(`.dvcignore`), so a run cut off by the end of a sitting would start again. `--save-unfinished` copies the
+state of every column run that has one but no finished oracle to `data/study/unfinished_td7_192k/<run>/`
+(`--state-root`) and tracks each copy (`store track`), and drops the copies (and their `.dvc` files) of runs
+that have finished since; `--load-unfinished` puts each stored state back into its run folder where that
+folder has none, so that `td7_probe.py --stage-run` continues it.
 """
 
 from __future__ import annotations
@@ -34,7 +44,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 
-from cfb_lib import common, config, data, envs, evaluation as ev, plots
+from cfb_lib import common, config, data, envs, evaluation as ev, plots, store
 from cfb_lib import td7 as td7_lib
 
 LINE = re.compile(r"^(\S+)/(\S+): (\d+) of (\d+) updates in (\S+) \(([\d.]+) min this call\)")
@@ -71,12 +81,56 @@ def install(runs: list[tuple[td7_lib.TD7Config, Path]], stage_root: str = "data/
     out = []
     for d in folders:
         dest = Path(stage_root) / d.name
-        dest.mkdir(parents=True, exist_ok=True)
         for name in ("model.pt", "curve.csv"):
-            tmp = dest / f".{name}.tmp"
-            shutil.copyfile(d / name, tmp)
-            tmp.replace(dest / name)  # atomic: the folder holds the old file or the new one, never half of one
+            _copy(d / name, dest / name)
         out.append(dest)
+    return out
+
+
+STATE_ROOT = "data/study/unfinished_td7_192k"
+"""where the training state of unfinished column runs is carried (outside the `.dvcignore` pattern)"""
+
+
+def _copy(src: Path, dest: Path) -> None:
+    """Copy atomically: `dest` holds the old file or the new one, never half of one."""
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dest.parent / f".{dest.name}.tmp"
+    shutil.copyfile(src, tmp)
+    tmp.replace(dest)
+
+
+def save_unfinished(runs: list[tuple[td7_lib.TD7Config, Path]], state_root: str | Path = STATE_ROOT
+                    ) -> tuple[list[Path], list[Path]]:
+    """Copy each unfinished run's `checkpoint.pt` to `state_root/<run>/`; drop the copies of finished runs.
+
+    Unfinished: the folder has a checkpoint but no oracle that `td7.finished_oracle` accepts for its config.
+    Returns (the state folders written, the state folders removed, with their `.dvc` files)."""
+    state_root = Path(state_root)
+    saved, dropped = [], []
+    for cfg, d in runs:
+        dest = state_root / d.name
+        if td7_lib.finished_oracle(cfg, d, "cpu") is not None:
+            if dest.exists():
+                shutil.rmtree(dest)
+                (state_root / f"{d.name}.dvc").unlink(missing_ok=True)
+                dropped.append(dest)
+        elif (d / "checkpoint.pt").exists():
+            _copy(d / "checkpoint.pt", dest / "checkpoint.pt")
+            saved.append(dest)
+    return saved, dropped
+
+
+def load_unfinished(runs: list[tuple[td7_lib.TD7Config, Path]], state_root: str | Path = STATE_ROOT
+                    ) -> list[Path]:
+    """Put each carried `checkpoint.pt` back into its run folder where that folder has no checkpoint and no
+    finished oracle (a folder that has one was trained here and is as new or newer); the folders filled."""
+    state_root = Path(state_root)
+    out = []
+    for cfg, d in runs:
+        src = state_root / d.name / "checkpoint.pt"
+        if src.exists() and not (d / "checkpoint.pt").exists() and td7_lib.finished_oracle(cfg, d, "cpu") is None:
+            _copy(src, d / "checkpoint.pt")
+            out.append(d)
     return out
 
 
@@ -97,7 +151,12 @@ def main() -> None:
     ap.add_argument("--figure", default="td7_192k")
     ap.add_argument("--csv", default="results/td7_192k.csv")
     ap.add_argument("--install", action="store_true", help="copy the finished column into the stage folders")
+    ap.add_argument("--save-unfinished", action="store_true", help="carry the unfinished runs' training state")
+    ap.add_argument("--load-unfinished", action="store_true", help="put the carried training state back")
+    ap.add_argument("--state-root", default=STATE_ROOT)
     a = ap.parse_args()
+    if a.install + a.save_unfinished + a.load_unfinished > 1:
+        ap.error("--install, --save-unfinished and --load-unfinished are separate steps: give one")
     P = config.fill(env=None, td7=None, evaluation=None, contexts=None, train_tasks=None, seeds=None)
     env = config.from_dict(ev.EnvConfig, P["env"], "env")
     evc = config.from_dict(ev.EvalConfig, P["evaluation"], "evaluation")
@@ -108,8 +167,24 @@ def main() -> None:
     stored = pd.read_csv("results/td7_seeds.csv").set_index(["context", "task", "seed"])
     minutes = minutes_from_logs(a.logs)
     seeds = list(P["seeds"])
+    folders = [(cfg, d) for _, _, _, cfg, d in column_runs(P, env, runs, a.steps, a.root)]
+    if a.save_unfinished:
+        saved, dropped = save_unfinished(folders, a.state_root)
+        for d in dropped:
+            print("dropped (finished)", d)
+        if saved:
+            store.track([str(d) for d in saved])
+        for d in saved:
+            print("saved", d)
+        print("next: make store, then commit", a.state_root)
+        return
+    if a.load_unfinished:
+        filled = load_unfinished(folders, a.state_root)
+        for d in filled:
+            print("state put back into", d)
+        print(f"{len(filled)} run(s) to continue with td7_probe.py --stage-run --root {a.root}")
+        return
     if a.install:
-        folders = [(cfg, d) for _, _, _, cfg, d in column_runs(P, env, runs, a.steps, a.root)]
         for d in install(folders):
             print("installed", d)
         print(f"next: td7.num_steps: {a.steps} in params.yaml, then\n"

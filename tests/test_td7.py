@@ -698,3 +698,40 @@ def test_probe_trains_other_settings_only_outside_the_stage_folders(tmp_path):
         p = subprocess.run([sys.executable, str(repo / "benchmarks/td7_probe.py"), *args], cwd=tmp_path, env=env,
                            capture_output=True, text=True, timeout=120)
         assert p.returncode == 2 and words in p.stderr, (args, p.stderr)
+
+
+def test_an_unfinished_column_run_travels_as_its_state_and_continues_to_the_same_oracle(tmp_path):
+    """`td7_column.py --save-unfinished` / `--load-unfinished`: a run cut off by the end of a sitting is carried
+    as its checkpoint (the finished folders are stored without one), put back on the next machine and continued
+    to the oracle an uninterrupted run gives; a finished run's carried state is dropped, and a folder that
+    already has a checkpoint is never overwritten."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(
+        "td7_column", Path(__file__).resolve().parents[1] / "benchmarks" / "td7_column.py")
+    col = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(col)
+    data = random_data()
+    cfg = tiny_cfg(num_steps=30, checkpoint_every=10, target_update_every=7, log_every=5, eval_every=10)
+    straight = td7.train(cfg, data, tmp_path / "straight" / "td7_a", progress=False)
+    run, state = tmp_path / "column" / "td7_a", tmp_path / "state"
+    td7.train(cfg, data, run, progress=False, stop_after=20)
+    saved, dropped = col.save_unfinished([(cfg, run)], state)
+    assert saved == [state / "td7_a"] and dropped == []
+    assert (state / "td7_a" / "checkpoint.pt").read_bytes() == (run / "checkpoint.pt").read_bytes()
+    # the next machine: only what was stored
+    (run / "checkpoint.pt").unlink()
+    assert col.load_unfinished([(cfg, run)], state) == [run]
+    before = (state / "td7_a" / "checkpoint.pt").read_bytes()
+    (state / "td7_a" / "checkpoint.pt").write_bytes(b"not this")  # a local checkpoint wins: nothing is put back
+    assert col.load_unfinished([(cfg, run)], state) == []
+    (state / "td7_a" / "checkpoint.pt").write_bytes(before)
+    resumed = td7.train(cfg, data, run, progress=False)
+    a, b = straight.tensors(), resumed.tensors()
+    assert resumed.step == 30 and all(torch.equal(a[k], b[k]) for k in a)
+    # finished now: its carried state (and the .dvc file that stored it) goes
+    (state / "td7_a.dvc").write_text("outs: []\n")
+    assert col.save_unfinished([(cfg, run)], state) == ([], [state / "td7_a"])
+    assert not (state / "td7_a").exists() and not (state / "td7_a.dvc").exists()
+    assert col.load_unfinished([(cfg, run)], state) == []
