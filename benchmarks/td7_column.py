@@ -143,6 +143,19 @@ def column_runs(P: dict, env, runs: list[tuple[str, str]], steps: int, root: str
             yield seed, c, t, cfg, td7_lib.stage_run_dir(cfg, c, t, arrays[(c, t)], root)
 
 
+def summary(df: pd.DataFrame, bar: float = 0.8) -> pd.DataFrame:
+    """Per seed, over its finished 192k runs: cells at `bar` x the planner at 96k and at 192k, and the mean
+    ratio at each length (the same cells at both, so the two lengths are compared within the same runs)."""
+    done = df.dropna(subset=["ratio_192k"])
+    rows = []
+    for seed, g in list(done.groupby("seed")) + [("all", done)]:
+        rows.append({"seed": seed, "cells": len(g), f"at_{bar}_96k": int((g.ratio_96k >= bar).sum()),
+                     f"at_{bar}_192k": int((g.ratio_192k >= bar).sum()),
+                     "mean_ratio_96k": round(float(g.ratio_96k.mean()), 2),
+                     "mean_ratio_192k": round(float(g.ratio_192k.mean()), 2)})
+    return pd.DataFrame(rows)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--root", default="data/study/td7_192k")
@@ -251,6 +264,7 @@ def main() -> None:
     Path(a.csv).parent.mkdir(parents=True, exist_ok=True)
     common.atomic_write_text(a.csv, df.to_csv(index=False))
     print(df.drop(columns="folder").to_markdown(index=False))
+    print(summary(df).to_markdown(index=False))
     for p in plots.savefig(fig, a.figure):
         print("wrote", p)
 

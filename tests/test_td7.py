@@ -700,11 +700,7 @@ def test_probe_trains_other_settings_only_outside_the_stage_folders(tmp_path):
         assert p.returncode == 2 and words in p.stderr, (args, p.stderr)
 
 
-def test_an_unfinished_column_run_travels_as_its_state_and_continues_to_the_same_oracle(tmp_path):
-    """`td7_column.py --save-unfinished` / `--load-unfinished`: a run cut off by the end of a sitting is carried
-    as its checkpoint (the finished folders are stored without one), put back on the next machine and continued
-    to the oracle an uninterrupted run gives; a finished run's carried state is dropped, and a folder that
-    already has a checkpoint is never overwritten."""
+def _td7_column():
     import importlib.util
     from pathlib import Path
 
@@ -712,6 +708,26 @@ def test_an_unfinished_column_run_travels_as_its_state_and_continues_to_the_same
         "td7_column", Path(__file__).resolve().parents[1] / "benchmarks" / "td7_column.py")
     col = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(col)
+    return col
+
+
+def test_column_summary_counts_only_finished_runs_hand_computed():
+    import pandas as pd
+
+    df = pd.DataFrame({"seed": [0, 0, 1, 1], "ratio_96k": [0.9, 0.5, 0.7, 0.81],
+                       "ratio_192k": [0.85, 0.8, 0.6, None]})  # seed 1's second run is still training
+    s = _td7_column().summary(df).set_index("seed")
+    assert s.loc[0, "cells"] == 2 and s.loc[0, "at_0.8_96k"] == 1 and s.loc[0, "at_0.8_192k"] == 2
+    assert s.loc[1, "cells"] == 1 and s.loc[1, "at_0.8_96k"] == 0 and s.loc[1, "mean_ratio_96k"] == 0.7
+    assert s.loc["all", "cells"] == 3 and s.loc["all", "mean_ratio_192k"] == 0.75
+
+
+def test_an_unfinished_column_run_travels_as_its_state_and_continues_to_the_same_oracle(tmp_path):
+    """`td7_column.py --save-unfinished` / `--load-unfinished`: a run cut off by the end of a sitting is carried
+    as its checkpoint (the finished folders are stored without one), put back on the next machine and continued
+    to the oracle an uninterrupted run gives; a finished run's carried state is dropped, and a folder that
+    already has a checkpoint is never overwritten."""
+    col = _td7_column()
     data = random_data()
     cfg = tiny_cfg(num_steps=30, checkpoint_every=10, target_update_every=7, log_every=5, eval_every=10)
     straight = td7.train(cfg, data, tmp_path / "straight" / "td7_a", progress=False)
