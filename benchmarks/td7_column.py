@@ -82,21 +82,13 @@ def install(runs: list[tuple[td7_lib.TD7Config, Path]], stage_root: str = "data/
     for d in folders:
         dest = Path(stage_root) / d.name
         for name in ("model.pt", "curve.csv"):
-            _copy(d / name, dest / name)
+            common.atomic_copy(d / name, dest / name)
         out.append(dest)
     return out
 
 
 STATE_ROOT = "data/study/unfinished_td7_192k"
 """where the training state of unfinished column runs is carried (outside the `.dvcignore` pattern)"""
-
-
-def _copy(src: Path, dest: Path) -> None:
-    """Copy atomically: `dest` holds the old file or the new one, never half of one."""
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dest.parent / f".{dest.name}.tmp"
-    shutil.copyfile(src, tmp)
-    tmp.replace(dest)
 
 
 def save_unfinished(runs: list[tuple[td7_lib.TD7Config, Path]], state_root: str | Path = STATE_ROOT
@@ -115,7 +107,7 @@ def save_unfinished(runs: list[tuple[td7_lib.TD7Config, Path]], state_root: str 
                 (state_root / f"{d.name}.dvc").unlink(missing_ok=True)
                 dropped.append(dest)
         elif (d / "checkpoint.pt").exists():
-            _copy(d / "checkpoint.pt", dest / "checkpoint.pt")
+            common.atomic_copy(d / "checkpoint.pt", dest / "checkpoint.pt")
             saved.append(dest)
     return saved, dropped
 
@@ -129,7 +121,7 @@ def load_unfinished(runs: list[tuple[td7_lib.TD7Config, Path]], state_root: str 
     for cfg, d in runs:
         src = state_root / d.name / "checkpoint.pt"
         if src.exists() and not (d / "checkpoint.pt").exists() and td7_lib.finished_oracle(cfg, d, "cpu") is None:
-            _copy(src, d / "checkpoint.pt")
+            common.atomic_copy(src, d / "checkpoint.pt")
             out.append(d)
     return out
 
@@ -180,7 +172,8 @@ def main() -> None:
     stored = pd.read_csv("results/td7_seeds.csv").set_index(["context", "task", "seed"])
     minutes = minutes_from_logs(a.logs)
     seeds = list(P["seeds"])
-    folders = [(cfg, d) for _, _, _, cfg, d in column_runs(P, env, runs, a.steps, a.root)]
+    column = list(column_runs(P, env, runs, a.steps, a.root))  # each dataset labelled once, for every step below
+    folders = [(cfg, d) for _, _, _, cfg, d in column]
     if a.save_unfinished:
         saved, dropped = save_unfinished(folders, a.state_root)
         for d in dropped:
@@ -207,7 +200,7 @@ def main() -> None:
     fig, axes = plt.subplots(len(seeds), len(runs), figsize=(3.3 * len(runs), 2.7 * len(seeds) + 0.5), squeeze=False)
     rows = []
     short = int(P["td7"]["num_steps"])  # the committed column's length
-    for seed, c, t, cfg, run_dir in column_runs(P, env, runs, a.steps, a.root):
+    for seed, c, t, cfg, run_dir in column:
         i, j = seeds.index(seed), runs.index((c, t))
         ax = axes[i, j]
         top = planner[(c, t)]
