@@ -63,6 +63,19 @@ def minutes_from_logs(paths: list[str]) -> dict[str, float]:
     return out
 
 
+def known_minutes(logged: dict[str, float], csv: str | Path) -> dict[str, float]:
+    """`logged` (from this machine's logs) completed with the minutes the previous table recorded for runs that
+    these logs do not name: a run trained on an earlier machine keeps its cost when its log is gone."""
+    out = dict(logged)
+    if Path(csv).exists():
+        prev = pd.read_csv(csv)
+        if "minutes" in prev and "folder" in prev:
+            for f, m in zip(prev["folder"], prev["minutes"]):
+                if f not in out and pd.notna(m):
+                    out[f] = float(m)
+    return out
+
+
 def window_mean(steps: np.ndarray, rets: np.ndarray, lo: int, hi: int) -> float | None:
     sel = (steps > lo) & (steps <= hi)
     return round(float(rets[sel].mean()), 1) if sel.any() else None
@@ -170,7 +183,7 @@ def main() -> None:
     t1 = pd.read_csv("results/table1.csv")
     planner = {(r.context, r.task): r.iqm for r in t1[t1.method == "planner"].itertuples()}
     stored = pd.read_csv("results/td7_seeds.csv").set_index(["context", "task", "seed"])
-    minutes = minutes_from_logs(a.logs)
+    minutes = known_minutes(minutes_from_logs(a.logs), a.csv)
     seeds = list(P["seeds"])
     column = list(column_runs(P, env, runs, a.steps, a.root))  # each dataset labelled once, for every step below
     folders = [(cfg, d) for _, _, _, cfg, d in column]

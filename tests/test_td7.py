@@ -722,6 +722,16 @@ def test_column_summary_counts_only_finished_runs_hand_computed():
     assert s.loc["all", "cells"] == 3 and s.loc["all", "mean_ratio_192k"] == 0.75
 
 
+def test_column_minutes_keep_the_previous_tables_cost_where_this_machines_logs_are_silent(tmp_path):
+    import pandas as pd
+
+    csv = tmp_path / "t.csv"
+    pd.DataFrame({"folder": ["a", "b", "c"], "minutes": [50.0, 40.0, None]}).to_csv(csv, index=False)
+    m = _td7_column().known_minutes({"b": 12.5, "d": 3.0}, csv)
+    assert m == {"a": 50.0, "b": 12.5, "d": 3.0}  # a log wins; an empty cell is not a cost
+    assert _td7_column().known_minutes({"d": 3.0}, tmp_path / "none.csv") == {"d": 3.0}
+
+
 def test_an_unfinished_column_run_travels_as_its_state_and_continues_to_the_same_oracle(tmp_path):
     """`td7_column.py --save-unfinished` / `--load-unfinished`: a run cut off by the end of a sitting is carried
     as its checkpoint (the finished folders are stored without one), put back on the next machine and continued
