@@ -1,8 +1,10 @@
 """Why the TD7 oracle scores 0 where the planner scores: its value along the planner's path (docs/td7_study.md).
 
     python benchmarks/td7_value_path.py --context middle_right --seed 0 --steps 64000 [--set discount=0.995]
+    python benchmarks/td7_value_path.py --context top_middle --seed 0 --steps 192000 --root data/study/td7_192k \
+        --label column192k_seed0   # a finished oracle of the 192k column: loaded, not trained
 
-Trains (or resumes) the oracle of (context, its task) in the `td7@<seed>` stage's checkpoint folder for the
+Trains (or resumes) the oracle of (context, its task) in the `td7@<seed>` stage's checkpoint folder (or under `--root`) for the
 default `td7` section with each `--set key=value` applied (a changed setting gets its own folder, so a lever
 trial never touches the stage's run), up to `--steps` updates, with the stage's curve evaluation. Then, for
 the oracle at that update:
@@ -90,6 +92,8 @@ def main() -> None:
     ap.add_argument("--radius", type=float, default=0.02, help="m: a dataset state this close is 'on the path'")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--params", default="params.yaml")
+    ap.add_argument("--root", default="data/checkpoints",
+                    help="the oracles' folders: the stage's, or a study's (data/study/td7_192k for the 192k column)")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     params = config.load_params(a.params)
@@ -109,7 +113,7 @@ def main() -> None:
         raise SystemExit(f"context {a.context!r} has no task of its own: pass --task")
     ds = data.load_dataset(f"data/datasets/{a.context}.npz")
     arrays = td7_lib.labelled_arrays(ds, task, env)
-    run_dir = td7_lib.stage_run_dir(cfg, a.context, task, arrays)
+    run_dir = td7_lib.stage_run_dir(cfg, a.context, task, arrays, a.root)
     print(f"{a.context}/{task} seed {a.seed} [{label}] in {run_dir}", flush=True)
 
     t0 = time.perf_counter()
