@@ -18,9 +18,14 @@ stages:
       - cfb_lib/envs.py
       - cfb_lib/evaluation.py
       - cfb_lib/fb.py
+      - cfb_lib/fb_model.py
       - cfb_lib/planner.py
       - cfb_lib/rnd.py
       - cfb_lib/td7.py
+      - cfb_lib/td7_agent.py
+      - cfb_lib/td7_lap.py
+      - cfb_lib/td7_nets.py
+      - cfb_lib/td7_train.py
     params:
       - params.yaml:
     outs:
@@ -113,6 +118,7 @@ stages:
         - cfb_lib/envs.py
         - cfb_lib/evaluation.py
         - cfb_lib/fb.py
+        - cfb_lib/fb_model.py
         - cfb_lib/planner.py
         - cfb_lib/plots.py
         - cfb_lib/rnd.py
@@ -157,6 +163,7 @@ stages:
         - cfb_lib/envs.py
         - cfb_lib/evaluation.py
         - cfb_lib/fb.py
+        - cfb_lib/fb_model.py
         - cfb_lib/planner.py
         - cfb_lib/plots.py
         - cfb_lib/rnd.py
@@ -195,6 +202,7 @@ stages:
       - cfb_lib/envs.py
       - cfb_lib/evaluation.py
       - cfb_lib/fb.py
+      - cfb_lib/fb_model.py
       - cfb_lib/planner.py
       - cfb_lib/plots.py
       - cfb_lib/rnd.py
@@ -246,6 +254,10 @@ stages:
         - cfb_lib/plots.py
         - cfb_lib/rnd.py
         - cfb_lib/td7.py
+        - cfb_lib/td7_agent.py
+        - cfb_lib/td7_lap.py
+        - cfb_lib/td7_nets.py
+        - cfb_lib/td7_train.py
         - data/datasets
       params:
         - runtime
@@ -290,6 +302,7 @@ stages:
       - cfb_lib/envs.py
       - cfb_lib/evaluation.py
       - cfb_lib/fb.py
+      - cfb_lib/fb_model.py
       - cfb_lib/planner.py
       - cfb_lib/plots.py
       - cfb_lib/rnd.py

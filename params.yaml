@@ -24,6 +24,7 @@ contexts:
 env:
   reward: dense          # dense | sparse | linear (see docs/deviations.md)
   dense_margin: 0.05     # gaussian margin (m) of the dense reward
+  action_repeat: 1       # physics steps each decision is held, rewards summed (1: the paper's; docs/fb_study.md lever screen)
 
 data:
   train_steps: 1000000   # transitions in the train context
@@ -66,6 +67,7 @@ evaluation:
   bootstrap_seed: 0
   eval_seed: 10000       # environment seed of the first evaluation episode
   curve_rollouts: 5      # episodes per task of the periodic evaluations in learning curves
+  fb_action: null        # how FB and CFB act: actor | average | greedy (null: the model's default; docs/fb_study.md)
 
 fb:                      # Forward-Backward (paper: Table 3 = profiles/paper.yaml); reduced widths and steps (docs/fb_study.md)
   arch:
@@ -84,6 +86,9 @@ fb:                      # Forward-Backward (paper: Table 3 = profiles/paper.yam
   lr_f: null             # per-network learning rates (null: lr)
   lr_b: null
   lr_actor: null
+  actor_ema: 0.0         # Polyak coefficient of an averaged actor used for acting (0: off, the paper's)
+  actor_every: 1         # one actor step every this many F/B steps (1: the paper's)
+  actor_steps: 1         # actor steps per actor update (1: the paper's)
   lr_decay_steps: 0      # cosine decay of every lr over this many updates, then held (0: constant, the paper's; docs/fb_study.md trial 8)
   lr_decay_to: 0.1       # lr multiplier reached at lr_decay_steps
   grad_clamp: null       # clamp each gradient element to +-grad_clamp (null: off)

@@ -199,13 +199,15 @@ def actor_saturation(model, zs: list, n: int = 512, seed: int = 0) -> float:
     return float(np.mean(sat))
 
 
-def train_context_returns(model, labels: "Dataset", env_cfg, episodes: int, seed: int) -> tuple[dict, dict]:
-    """({task: z}, {task: returns [episodes]}) in the train context, z from `labels` with each task's reward (Eq. 3)."""
+def train_context_returns(model, labels: "Dataset", env_cfg, episodes: int, seed: int,
+                          action: str | None = None) -> tuple[dict, dict]:
+    """({task: z}, {task: returns [episodes]}) in the train context, z from `labels` with each task's reward (Eq. 3);
+    `action` as in `fb.FBModel.act` (evaluation.fb_action)."""
     from cfb_lib import envs, evaluation, fb
 
     zs = {t: task_z(model, labels, t, env_cfg) for t in envs.TASKS}
-    rets = evaluation.evaluate_tasks(lambda t: fb.make_policy(model, zs[t]), "train", envs.TASKS, episodes, seed,
-                                     env_cfg)
+    rets = evaluation.evaluate_tasks(lambda t: fb.make_policy(model, zs[t], action), "train", envs.TASKS, episodes,
+                                     seed, env_cfg)
     return zs, rets
 
 
@@ -233,11 +235,12 @@ def fb_curve_eval(labels: "Dataset", env_cfg, eval_cfg, discount: float):
                                                   eval_cfg.eval_seed + 1_000_000, discount)
 
 
-def task_policy(model, labels: "Dataset", task: str, env_cfg, classifier=None, delta_r_scale: float = 1.0):
-    """π_z for `task`, z from `task_z`."""
+def task_policy(model, labels: "Dataset", task: str, env_cfg, classifier=None, delta_r_scale: float = 1.0,
+                action: str | None = None):
+    """π_z for `task`, z from `task_z`; `action` as in `fb.FBModel.act` (evaluation.fb_action, shared by FB and CFB)."""
     from cfb_lib import fb
 
-    return fb.make_policy(model, task_z(model, labels, task, env_cfg, classifier, delta_r_scale))
+    return fb.make_policy(model, task_z(model, labels, task, env_cfg, classifier, delta_r_scale), action)
 
 
 class DynamicsOracle:
@@ -250,12 +253,13 @@ class DynamicsOracle:
     the classifiers' separates classifier error from what the FB model itself can express.
     """
 
-    def __init__(self, context, penalty: float = 1.0, tol: float = 1e-4):
+    def __init__(self, context, penalty: float = 1.0, tol: float = 1e-4, action_repeat: int = 1):
         from cfb_lib import envs
 
         if not penalty > 0:
             raise ValueError(f"penalty must be > 0, got {penalty!r}")
         self.context, self.penalty, self.tol = context, float(penalty), float(tol)
+        self.action_repeat = envs.check_action_repeat(action_repeat)  # physics steps per transition
         self._physics = envs.make(context, "reach_top_left").physics
 
     def changed(self, obs: Any, actions: Any, next_obs: Any) -> np.ndarray:
@@ -268,7 +272,8 @@ class DynamicsOracle:
             with physics.reset_context():
                 physics.set_state(s[i])
             physics.set_control(a[i])
-            physics.step()
+            for _ in range(self.action_repeat):
+                physics.step()
             out[i] = np.abs(physics.get_state() - s2[i]).max() > self.tol
         return out
 

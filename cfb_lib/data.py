@@ -305,30 +305,31 @@ def occupancy(xy: np.ndarray, cell: float = 0.01) -> np.ndarray:
     return _binned_sums(xy, 0.0, cell)[1]
 
 
-def _sample_nstep(rng: np.random.Generator, lo: int, filled: int, nstep: int, batch: int) -> np.ndarray:
+def _sample_nstep(rng: np.random.Generator, lo: int, filled: int, nstep: int, batch: int,
+                  episode: int = envs.EPISODE_STEPS) -> np.ndarray:
     """Indices of replay rows in [lo, filled) whose n-step successor (+nstep-1 rows) is in the same episode.
 
-    The replay holds finished episodes only, each as EPISODE_STEPS consecutive rows from row 0.
+    The replay holds finished episodes only, each as `episode` consecutive rows from row 0.
     """
     out = np.empty(0, dtype=np.int64)
     while len(out) < batch:
         i = rng.integers(lo, filled, size=2 * batch)
-        out = np.concatenate([out, i[i % envs.EPISODE_STEPS + nstep - 1 < envs.EPISODE_STEPS]])
+        out = np.concatenate([out, i[i % episode + nstep - 1 < episode]])
     return out[:batch]
 
 
-def episode_offsets(n_envs: int, stagger: bool) -> np.ndarray:
-    """[n_envs] vector step at which each environment starts its first episode.
+def episode_offsets(n_envs: int, stagger: bool, episode: int = envs.EPISODE_STEPS) -> np.ndarray:
+    """[n_envs] vector step at which each environment starts its first episode (of `episode` steps).
 
     Staggered: evenly spread over one episode, so episodes start (and the agent's policy is sampled) at
     n_envs different phases instead of all together; lock-step: all at 0.
     """
-    return (np.arange(n_envs) * envs.EPISODE_STEPS) // n_envs if stagger else np.zeros(n_envs, dtype=np.int64)
+    return (np.arange(n_envs) * episode) // n_envs if stagger else np.zeros(n_envs, dtype=np.int64)
 
 
 def collect(context: str | envs.Context, steps: int, n_envs: int = 16, seed: int = 0, agent: str = "rnd",
             rnd_cfg: RNDConfig | None = None, device: str = "auto", progress: bool = True,
-            stagger: bool = True, starts: str = "spawn") -> Dataset:
+            stagger: bool = True, starts: str = "spawn", action_repeat: int = 1) -> Dataset:
     """Reward-free collection of >= `steps` transitions (whole 1000-step episodes) in `context`.
 
     `n_envs` environments step side by side with one batched actor forward; each runs the same number of
@@ -336,22 +337,25 @@ def collect(context: str | envs.Context, steps: int, n_envs: int = 16, seed: int
     episode enters the replay (and the dataset, in order of completion) only once it is finished, and the
     agent (RND) learns online with one update per `rnd_cfg.update_every` transitions taken. With
     n_envs = 1 this is URLB's single-environment loop. Episodes start in the spawn square or, with
-    `starts="free"`, anywhere in the context's reachable free space (`envs.STARTS`).
+    `starts="free"`, anywhere in the context's reachable free space (`envs.STARTS`). With `action_repeat`
+    k > 1 the agent decides every k physics steps (`envs.VectorEnv`): a transition is one decision, an
+    episode 1000 / k of them, and `steps` counts decisions.
     """
     ctx = envs.get_context(context)
     rnd_cfg = rnd_cfg or RNDConfig()
     dev = common.get_device(device)
-    T = envs.EPISODE_STEPS
+    T = envs.decisions_per_episode(action_repeat)
     per_env = -(-steps // (n_envs * T))  # episodes per environment
     total = per_env * n_envs * T
     buf = {k: np.zeros((total, *shape), dtype) for k, (shape, dtype) in SCHEMA.items()}
     ep = {k: np.zeros((n_envs, T, *shape), dtype) for k, (shape, dtype) in SCHEMA.items() if k not in ("episode", "step")}
     rng = np.random.default_rng(seed)
-    venv = envs.VectorEnv(ctx, ctx.task or envs.TASKS[0], n=n_envs, seed=seed * 100_003, starts=starts)
+    venv = envs.VectorEnv(ctx, ctx.task or envs.TASKS[0], n=n_envs, seed=seed * 100_003, starts=starts,
+                          action_repeat=action_repeat)
     learner = RNDAgent(rnd_cfg, OBS_DIM, ACTION_DIM, dev, seed) if agent == "rnd" else None
     gen = torch.Generator().manual_seed(seed)
     disc = torch.full((rnd_cfg.batch_size, 1), (rnd_cfg.discount ** rnd_cfg.nstep), device=dev)
-    offsets = episode_offsets(n_envs, stagger)
+    offsets = episode_offsets(n_envs, stagger, T)
     obs = np.zeros((n_envs, OBS_DIM), np.float32)
     taken, filled, done_eps, debt, updates, t0 = 0, 0, 0, 0.0, 0, time.perf_counter()
     bar = tqdm(total=total, desc=f"collect {ctx.name} ({agent})", unit="tr", disable=not progress, mininterval=2)
@@ -385,7 +389,7 @@ def collect(context: str | envs.Context, steps: int, n_envs: int = 16, seed: int
             while debt >= 1:
                 debt -= 1
                 idx = _sample_nstep(rng, max(0, filled - rnd_cfg.replay_size), filled, rnd_cfg.nstep,
-                                    rnd_cfg.batch_size)
+                                    rnd_cfg.batch_size, T)
                 batch = [torch.as_tensor(a, device=dev) for a in
                          (buf["observation"][idx], buf["action"][idx],
                           buf["next_observation"][idx + rnd_cfg.nstep - 1])]
@@ -401,13 +405,15 @@ def collect(context: str | envs.Context, steps: int, n_envs: int = 16, seed: int
         meta["spawn"] = [list(c) for c in ctx.spawn]
     if starts != "spawn":  # recorded only when not the default, so spawn-start files keep their bytes
         meta["starts"] = starts
+    if action_repeat != 1:  # likewise
+        meta["action_repeat"] = action_repeat
     ds = Dataset(**buf, meta=meta)
     ds.timing = {"seconds": round(time.perf_counter() - t0, 2), "code_version": code_version(), **common.machine_info()}
     return ds
 
 
 def collect_cached(context: envs.Context, steps: int, cfg: DataConfig, cache_dir: str | os.PathLike,
-                   agent: str | None = None, progress: bool = True) -> Dataset:
+                   agent: str | None = None, progress: bool = True, action_repeat: int = 1) -> Dataset:
     """`collect`, resumable per context: a finished collection is cached under a hash of its settings
     (the context's geometry included) and of the code that collects it (`common.code_digest` of this module
     and what it imports), so a re-run after an interruption skips what is already done, and a change to the
@@ -417,6 +423,8 @@ def collect_cached(context: envs.Context, steps: int, cfg: DataConfig, cache_dir
     key = {"context": context.key(), "steps": steps, "n_envs": cfg.n_envs, "seed": cfg.seed,
            "agent": agent, "rnd": dataclasses.asdict(cfg.rnd) if agent == "rnd" else None,
            "stagger": cfg.stagger, "starts": cfg.starts_of(context), "code": common.code_digest(COLLECTION_CODE)}
+    if action_repeat != 1:  # keyed only when set, so the cache of action-repeat-1 collections keeps its names
+        key["action_repeat"] = action_repeat
     starts = key["starts"]
     path = Path(cache_dir) / f"{context.name}-{agent}-{common.config_hash(key)}.npz"
     timing_path = path.with_suffix(".json")
@@ -427,7 +435,8 @@ def collect_cached(context: envs.Context, steps: int, cfg: DataConfig, cache_dir
             return ds
         except DatasetError as e:  # a corrupt cache entry is re-collected, never trusted
             print(f"ignoring cache entry: {e}")
-    ds = collect(context, steps, cfg.n_envs, cfg.seed, agent, cfg.rnd, cfg.device, progress, cfg.stagger, starts)
+    ds = collect(context, steps, cfg.n_envs, cfg.seed, agent, cfg.rnd, cfg.device, progress, cfg.stagger, starts,
+                 action_repeat)
     save_dataset(path, ds)
     common.write_json(timing_path, ds.timing)
     return ds

@@ -74,7 +74,7 @@ def run_point(point: Point, s: Settings) -> dict:
     impossible = cfb.DynamicsOracle(point.context).changed(lab.observation, lab.action, lab.next_observation)
     model = fb.load_model(point.model_path)
     ctx, env, evc = point.context, s.env, s.evaluation
-    r = ev.evaluate(cfb.task_policy(model, lab, ctx.task, env, clf, s.delta_r_scale), ctx, ctx.task,
+    r = ev.evaluate(cfb.task_policy(model, lab, ctx.task, env, clf, s.delta_r_scale, evc.fb_action), ctx, ctx.task,
                     evc.rollouts, evc.eval_seed, env.reward, env.dense_margin)
     records = [{**rec, "size": size} for rec in ev.return_records("CFB", ctx.name, ctx.task, point.seed, r)]
     check = {"seed": point.seed, "context": ctx.name, "size": size, "heldout_acc_trans": m["heldout_acc_trans"],

@@ -51,6 +51,18 @@ reachable free space (a collection protocol for test-context data that covers th
 FREE_START_CELL = 0.01  # grid (m) of the reachability check of free starts
 
 
+def check_action_repeat(k: int) -> int:
+    """`k` if it is a valid action repeat (an integer >= 1 that divides the 1000-step episode), else a ValueError."""
+    if isinstance(k, bool) or not isinstance(k, int) or k < 1 or EPISODE_STEPS % k:
+        raise ValueError(f"action_repeat must be an integer >= 1 that divides {EPISODE_STEPS}, got {k!r}")
+    return k
+
+
+def decisions_per_episode(action_repeat: int = 1) -> int:
+    """Decisions (transitions) of one 1000-physics-step episode when each action is held `action_repeat` steps."""
+    return EPISODE_STEPS // check_action_repeat(action_repeat)
+
+
 @dataclasses.dataclass(frozen=True)
 class Box:
     """An axis-aligned wall box in the maze plane: centre (x, y) and half-size (hx, hy), in metres."""
@@ -418,13 +430,18 @@ class VectorEnv:
     this task, without its per-step Python bookkeeping (observation dicts, reward, time-limit checks).
     The reward is the vectorised `reward`, identical to the task's. All episodes last exactly 1000 steps,
     so the N episodes start and end together. A test checks equality with `Environment.step`.
+
+    With `action_repeat` k > 1 one step is one *decision*: the action is held for k physics steps and the
+    reward is summed over them, so an episode is still 20 s (1000 / k decisions) and a return stays on the
+    0-1000 scale.
     """
 
     def __init__(self, context: str | Context, task: str = "reach_top_left", n: int = 8, seed: int = 0,
                  reward: str = "dense", margin: float = DEFAULT_DENSE_MARGIN, params: dict | None = None,
-                 starts: str = "spawn"):
+                 starts: str = "spawn", action_repeat: int = 1):
         ctx = get_context(context, params)
         self.context, self.task, self.reward_kind, self.margin = ctx, task, reward, margin
+        self.action_repeat = check_action_repeat(action_repeat)
         self.envs = [make(ctx, task, seed=seed + i, reward=reward, margin=margin, starts=starts) for i in range(n)]
         self.t = 0
 
@@ -443,15 +460,18 @@ class VectorEnv:
         return self._obs()
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
-        """Step each env with actions [n, 2]: (next observations [n, 4], rewards [n], episode over)."""
+        """Step each env with actions [n, 2] (held `action_repeat` physics steps): (next observations [n, 4],
+        rewards [n] summed over the physics steps, episode over)."""
         actions = np.asarray(actions, dtype=np.float64)
-        for e, a in zip(self.envs, actions):
-            e.physics.set_control(a)
-            e.physics.step()
+        rew = np.zeros(len(self.envs))
+        for _ in range(self.action_repeat):
+            for e, a in zip(self.envs, actions):
+                e.physics.set_control(a)
+                e.physics.step()
+            obs = self._obs()
+            rew += reward(self.task, obs, actions, self.reward_kind, self.margin)
         self.t += 1
-        obs = self._obs()
-        rew = reward(self.task, obs, actions, self.reward_kind, self.margin)
-        return obs, rew, self.t >= EPISODE_STEPS
+        return obs, rew, self.t >= EPISODE_STEPS // self.action_repeat
 
     def reset_some(self, idx: Sequence[int]) -> np.ndarray:
         """Reset only the environments `idx` (each one's own seeded start): their observations [k, 4]."""
@@ -463,10 +483,12 @@ class VectorEnv:
         """Step only the environments `idx` with actions [k, 2]: their next observations [k, 4].
 
         For collectors whose environments run out of phase (staggered episodes); the caller keeps time.
+        Each action is held `action_repeat` physics steps.
         """
         for i, a in zip(idx, np.asarray(actions, dtype=np.float64)):
             self.envs[i].physics.set_control(a)
-            self.envs[i].physics.step()
+            for _ in range(self.action_repeat):
+                self.envs[i].physics.step()
         return self._obs_of(idx)
 
     def _obs_of(self, idx: Sequence[int]) -> np.ndarray:

@@ -26,8 +26,11 @@ class EnvConfig:
     """reward of the reach tasks: dense (default), sparse (ExORL's), linear or cone"""
     dense_margin: float = envs.DEFAULT_DENSE_MARGIN
     """distance scale (m) of the reward: the dense reward's gaussian margin, the cone reward's radius"""
+    action_repeat: int = 1
+    """physics steps each decision is held (rewards summed over them; 1: the paper's, one action per 20 ms step)"""
 
     def __post_init__(self) -> None:
+        envs.check_action_repeat(self.action_repeat)
         if self.reward not in envs.REWARDS:
             raise ValueError(f"env.reward must be one of {envs.REWARDS}, got {self.reward!r}")
         if self.dense_margin <= 0:
@@ -48,18 +51,24 @@ class EvalConfig:
     """first environment seed of evaluation episodes (spawns differ from training data)"""
     curve_rollouts: int = 5
     """episodes per task of the periodic evaluations during training (learning curves)"""
+    fb_action: str | None = None
+    """how FB and CFB act: actor, average (the Polyak-averaged actor), greedy (argmax of the critic over a 7 x 7
+    action grid plus the actor's action); None: the model's default (average if trained with fb.actor_ema > 0)"""
 
     def __post_init__(self) -> None:
         if self.rollouts <= 0 or self.bootstrap_reps <= 0:
             raise ValueError("evaluation.rollouts and evaluation.bootstrap_reps must be positive")
+        if self.fb_action not in (None, "actor", "average", "greedy"):
+            raise ValueError(f"evaluation.fb_action must be null, actor, average or greedy, got {self.fb_action!r}")
 
 
 def rollout(policy: Policy, context: str | envs.Context, task: str, episodes: int = 10, seed: int = 0,
             reward: str = "dense", margin: float = envs.DEFAULT_DENSE_MARGIN,
-            record: bool = False) -> dict[str, np.ndarray]:
+            record: bool = False, action_repeat: int = 1) -> dict[str, np.ndarray]:
     """Run `episodes` episodes side by side: {"returns": [episodes]}, plus with `record`
-    "obs" [episodes, 1001, 4] and "actions" [episodes, 1000, 2]."""
-    venv = envs.VectorEnv(context, task, n=episodes, seed=seed, reward=reward, margin=margin)
+    "obs" [episodes, T + 1, 4] and "actions" [episodes, T, 2], T = 1000 / action_repeat decisions."""
+    venv = envs.VectorEnv(context, task, n=episodes, seed=seed, reward=reward, margin=margin,
+                          action_repeat=action_repeat)
     obs = venv.reset()
     total = np.zeros(episodes)
     seen, acts = [obs], []
@@ -79,9 +88,9 @@ def rollout(policy: Policy, context: str | envs.Context, task: str, episodes: in
 
 
 def evaluate(policy: Policy, context: str | envs.Context, task: str, episodes: int = 10, seed: int = 0,
-             reward: str = "dense", margin: float = envs.DEFAULT_DENSE_MARGIN) -> np.ndarray:
+             reward: str = "dense", margin: float = envs.DEFAULT_DENSE_MARGIN, action_repeat: int = 1) -> np.ndarray:
     """Per-episode returns [episodes] of `policy` on (context, task)."""
-    return rollout(policy, context, task, episodes, seed, reward, margin)["returns"]
+    return rollout(policy, context, task, episodes, seed, reward, margin, action_repeat=action_repeat)["returns"]
 
 
 def curve_eval(policy_of: Callable[[Any], Policy], context: str | envs.Context, task: str,
@@ -93,7 +102,7 @@ def curve_eval(policy_of: Callable[[Any], Policy], context: str | envs.Context, 
 
     def eval_fn(agent: Any, step: int) -> dict:
         r = evaluate(policy_of(agent), context, task, eval_cfg.curve_rollouts, eval_cfg.eval_seed + 1_000_000,
-                     env_cfg.reward, env_cfg.dense_margin)
+                     env_cfg.reward, env_cfg.dense_margin, env_cfg.action_repeat)
         return {"return": float(np.mean(r))}
 
     return eval_fn
@@ -207,8 +216,8 @@ def window_change(steps: Sequence[int], returns: Sequence[float], end: int, wind
 def evaluate_tasks(policy_for: Callable[[str], Policy], context: str | envs.Context, tasks: Sequence[str],
                    episodes: int, seed: int, env_cfg: EnvConfig) -> dict[str, np.ndarray]:
     """Per-episode returns {task: [episodes]} of the policy `policy_for(task)` on each task in `context`."""
-    return {t: evaluate(policy_for(t), context, t, episodes, seed, env_cfg.reward, env_cfg.dense_margin)
-            for t in tasks}
+    return {t: evaluate(policy_for(t), context, t, episodes, seed, env_cfg.reward, env_cfg.dense_margin,
+                        env_cfg.action_repeat) for t in tasks}
 
 
 TABLE_COLUMNS = ["context", "task", "method", "iqm", "ci_low", "ci_high", "n_runs", "n_seeds", "iqm_seed_mean"]

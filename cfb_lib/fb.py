@@ -1,4 +1,5 @@
-"""Forward-Backward (FB) behaviour foundation model: networks, losses, offline pre-training, task inference.
+"""Forward-Backward (FB) behaviour foundation model: losses, the agent, offline pre-training (the networks,
+acting and model files are in `cfb_lib.fb_model`, re-exported here).
 
 FB learns, from reward-free transitions, a forward map F(s, a, z), a backward map B(s') and a family of
 policies pi(s, z) such that F(s, a, z)^T B(s') approximates the successor measure of pi_z and pi_z is greedy
@@ -9,7 +10,8 @@ Architecture and hyper-parameters follow the CFB paper (Appendix B.2, Table 3); 
 the paper's values (the `paper` profile). Layer normalisation + Tanh after the first layer of every MLP, ReLU
 elsewhere. Details the paper leaves open follow the public FB implementations: orthogonal weights and zero
 biases at init, a ReLU on the 512-d preprocessor embeddings, the online actor for the TD target actions, a straight-through clamp of the
-smoothed actions, z mixing with B of the current (not next) batch states.
+smoothed actions, z mixing with B of the current (not next) batch states. Levers beyond the paper, each off
+by default (`NEUTRAL`): an averaged actor for acting, fewer or more actor steps per F/B step.
 
 Training is deterministic given `FBConfig.seed`: all sampling (batches, z, policy noise) draws from one
 torch.Generator whose state is checkpointed, so an interrupted and resumed run ends with exactly the same
@@ -24,7 +26,6 @@ from __future__ import annotations
 import contextlib
 import copy
 import csv
-import dataclasses
 import io
 import math
 import time
@@ -35,7 +36,6 @@ from typing import Callable
 
 import numpy as np
 import torch
-import torch.nn.functional as nnf
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
@@ -43,63 +43,20 @@ from cfb_lib import common
 from cfb_lib.common import (EXTENDABLE_KEYS, atomic_write_text, check_not_longer, get_device, load_checkpoint,
                             save_checkpoint)
 from cfb_lib.config import from_dict, to_dict
+from cfb_lib.fb_model import (ACTIONS, GREEDY_GRID, MODEL_FORMAT, PIECE_KEYS, Actor, BackwardMap,  # noqa: F401
+                              FBArch, FBModel, ForwardMap, _require, load_model, make_policy, mlp, orthogonal_init,
+                              project_z, save_model, train_pieces)
 
 LOSS_NAMES = ("fb_loss", "ortho_loss", "actor_loss")
 DATA_KEYS = ("observation", "action", "next_observation")
 CHECKPOINT_FORMAT = "cfb_lib.fb.checkpoint/1"
 TRAINING_CODE = ("fb",)
 """the modules whose code (with what they import) a training piece records: `common.code_digest`"""
-MODEL_FORMAT = "cfb_lib.fb.model/1"
 
 
 # ----------------------------------------------------------------------------------------------------------
 # Configuration
 # ----------------------------------------------------------------------------------------------------------
-
-
-def _require(ok: bool, name: str, msg: str, value: object) -> None:
-    if not ok:
-        raise ValueError(f"{name} {msg}, got {value!r}")
-
-
-@dataclass
-class FBArch:
-    """Network sizes; defaults are the paper's (Table 3, point-mass maze)."""
-
-    obs_dim: int = 4
-    """observation size (maze: x, y position and velocity)"""
-    action_dim: int = 2
-    """action size (maze: x, y tilt), actions lie in [-1, 1]"""
-    z_dim: int = 100
-    """latent task dimension d (100 for the maze); z lives on the sphere of radius sqrt(d)"""
-    preprocessor_hidden_dim: int = 1024
-    """hidden width of the (s,a), (s,z) and s preprocessors of F and the actor"""
-    preprocessor_hidden_layers: int = 2
-    """hidden layers of each preprocessor"""
-    preprocessor_output_dim: int = 512
-    """embedding size of each preprocessor"""
-    f_hidden_dim: int = 1024
-    """hidden width of each of the two F heads"""
-    f_hidden_layers: int = 2
-    """hidden layers of each F head"""
-    b_hidden_dim: int = 256
-    """hidden width of B"""
-    b_hidden_layers: int = 3
-    """hidden layers of B"""
-    actor_hidden_dim: int = 1024
-    """hidden width of the actor trunk (after its preprocessors)"""
-    actor_hidden_layers: int = 2
-    """hidden layers of the actor trunk"""
-    b_input: str = "state"
-    """what B sees: 'state' (the paper: position and velocity) or 'position' (x, y only, controllable_agent's maze goal space)"""
-
-    def __post_init__(self) -> None:
-        for f in dataclasses.fields(self):
-            v = getattr(self, f.name)
-            if f.name == "b_input":
-                _require(v in ("state", "position"), f.name, "must be 'state' or 'position'", v)
-                continue
-            _require(isinstance(v, int) and not isinstance(v, bool) and v >= 1, f.name, "must be an integer >= 1", v)
 
 
 @dataclass
@@ -116,6 +73,13 @@ class FBConfig:
     """learning rate of B (None: lr; metamotivo's maze config: 1e-6)"""
     lr_actor: float | None = None
     """learning rate of the actor (None: lr; metamotivo's maze config: 1e-6)"""
+    actor_ema: float = 0.0
+    """Polyak coefficient of an averaged copy of the actor, kept beside the online one and used for acting
+    (0: off, acting uses the online actor, the paper's); the averaged copy never enters training"""
+    actor_every: int = 1
+    """one actor step every this many F/B steps (TD3's policy delay; 1: every step, the paper's)"""
+    actor_steps: int = 1
+    """actor steps per actor update, on the same batch and z with fresh smoothing noise (1: the paper's)"""
     lr_decay_steps: int = 0
     """cosine decay of every learning rate over this many updates, then held (0: constant lr, the paper's)"""
     lr_decay_to: float = 0.1
@@ -173,6 +137,10 @@ class FBConfig:
             v = getattr(self, name)
             if v is not None or name == "lr":
                 _require(v > 0 and math.isfinite(v), name, "must be a positive number", v)
+        _require(0.0 <= self.actor_ema < 1.0, "actor_ema", "must be in [0, 1) (0: off)", self.actor_ema)
+        for name in ("actor_every", "actor_steps"):
+            v = getattr(self, name)
+            _require(isinstance(v, int) and not isinstance(v, bool) and v >= 1, name, "must be an integer >= 1", v)
         _require(self.lr_decay_steps >= 0, "lr_decay_steps", "must be >= 0 (0: constant lr)", self.lr_decay_steps)
         _require(0.0 <= self.lr_decay_to <= 1.0, "lr_decay_to", "must be in [0, 1]", self.lr_decay_to)
         _require(self.init in ("default", "orthogonal"), "init", "must be 'default' or 'orthogonal'", self.init)
@@ -192,192 +160,6 @@ class FBConfig:
         _require(self.snapshot_every >= 0, "snapshot_every", "must be >= 0", self.snapshot_every)
         _require(self.device in ("auto", "cpu", "cuda") or self.device.startswith("cuda:"), "device",
                  "must be 'auto', 'cpu' or 'cuda'", self.device)
-
-
-# ----------------------------------------------------------------------------------------------------------
-# Networks
-# ----------------------------------------------------------------------------------------------------------
-
-
-def mlp(in_dim: int, hidden_dim: int, hidden_layers: int, out_dim: int, *, out_relu: bool = False) -> nn.Sequential:
-    """Linear -> LayerNorm -> Tanh, then (hidden_layers - 1) x [Linear -> ReLU], then a Linear output."""
-    layers: list[nn.Module] = [nn.Linear(in_dim, hidden_dim), nn.LayerNorm(hidden_dim), nn.Tanh()]
-    for _ in range(hidden_layers - 1):
-        layers += [nn.Linear(hidden_dim, hidden_dim), nn.ReLU(inplace=True)]
-    layers.append(nn.Linear(hidden_dim, out_dim))
-    if out_relu:  # preprocessor embeddings, as in both public FB implementations
-        layers.append(nn.ReLU(inplace=True))
-    return nn.Sequential(*layers)
-
-
-def _preprocessor(in_dim: int, arch: FBArch) -> nn.Sequential:
-    return mlp(in_dim, arch.preprocessor_hidden_dim, arch.preprocessor_hidden_layers, arch.preprocessor_output_dim,
-               out_relu=True)
-
-
-class ForwardMap(nn.Module):
-    """F(s, a, z): preprocessors P1(s, a), P2(s, z) -> concatenation -> two independent heads."""
-
-    def __init__(self, arch: FBArch):
-        super().__init__()
-        self.pre_sa = _preprocessor(arch.obs_dim + arch.action_dim, arch)
-        self.pre_sz = _preprocessor(arch.obs_dim + arch.z_dim, arch)
-        h = 2 * arch.preprocessor_output_dim
-        self.heads = nn.ModuleList(mlp(h, arch.f_hidden_dim, arch.f_hidden_layers, arch.z_dim) for _ in range(2))
-
-    def forward(self, obs: Tensor, action: Tensor, z: Tensor) -> Tensor:
-        h = torch.cat([self.pre_sa(torch.cat([obs, action], -1)), self.pre_sz(torch.cat([obs, z], -1))], -1)  # [n, 2P]
-        return torch.stack([head(h) for head in self.heads]).float()  # [2, n, d]
-
-
-class BackwardMap(nn.Module):
-    """B(s): MLP, then L2-normalised onto the sphere of radius sqrt(d)."""
-
-    def __init__(self, arch: FBArch):
-        super().__init__()
-        self.position_only = arch.b_input == "position"
-        self.net = mlp(2 if self.position_only else arch.obs_dim, arch.b_hidden_dim, arch.b_hidden_layers, arch.z_dim)
-
-    def forward(self, obs: Tensor) -> Tensor:
-        return project_z(self.net(obs[..., :2] if self.position_only else obs).float())  # [n, d]
-
-
-class Actor(nn.Module):
-    """pi(s, z): preprocessors P1(s), P2(s, z) -> concatenation -> trunk -> tanh (deterministic mean action)."""
-
-    def __init__(self, arch: FBArch):
-        super().__init__()
-        self.pre_s = _preprocessor(arch.obs_dim, arch)
-        self.pre_sz = _preprocessor(arch.obs_dim + arch.z_dim, arch)
-        self.trunk = mlp(2 * arch.preprocessor_output_dim, arch.actor_hidden_dim, arch.actor_hidden_layers,
-                         arch.action_dim)
-
-    def forward(self, obs: Tensor, z: Tensor) -> Tensor:
-        h = torch.cat([self.pre_s(obs), self.pre_sz(torch.cat([obs, z], -1))], -1)  # [n, 2P]
-        return torch.tanh(self.trunk(h).float())  # [n, action_dim]
-
-
-def orthogonal_init(module: nn.Module) -> None:
-    """Orthogonal weights and zero biases for every Linear layer (controllable_agent's and metamotivo's init)."""
-    for m in module.modules():
-        if isinstance(m, nn.Linear):
-            nn.init.orthogonal_(m.weight)
-            nn.init.zeros_(m.bias)
-
-
-def project_z(z: Tensor) -> Tensor:
-    """Rescale the rows of z onto the sphere of radius sqrt(d)."""
-    return math.sqrt(z.shape[-1]) * nnf.normalize(z, dim=-1)
-
-
-class FBModel(nn.Module):
-    """The pre-trained FB model: forward map, backward map, actor; task inference and acting."""
-
-    def __init__(self, arch: FBArch | None = None):
-        super().__init__()
-        self.arch = arch or FBArch()
-        self.forward_map = ForwardMap(self.arch)
-        self.backward_map = BackwardMap(self.arch)
-        self.actor = Actor(self.arch)
-        # observation standardisation (FBConfig.standardize_obs): identity unless set from the data
-        self.register_buffer("obs_loc", torch.zeros(self.arch.obs_dim))  # [obs_dim]
-        self.register_buffer("obs_scale", torch.ones(self.arch.obs_dim))  # [obs_dim]
-
-    def normalize(self, obs: Tensor) -> Tensor:
-        """What the networks see: (obs - obs_loc) / obs_scale (the identity unless standardize_obs was on)."""
-        return (obs - self.obs_loc) / self.obs_scale
-
-    @property
-    def device(self) -> torch.device:
-        return next(self.parameters()).device
-
-    def _tensor(self, x) -> Tensor:
-        return torch.as_tensor(x, dtype=torch.float32, device=self.device)
-
-    @torch.no_grad()
-    def reward_embedding(self, next_obs: Tensor, rewards: Tensor, batch_size: int = 4096) -> Tensor:
-        """mean_k r_k B(s'_k), the unnormalised z of Eq. 3; next_obs [K, obs_dim], rewards [K] -> [d]."""
-        next_obs, rewards = self._tensor(next_obs), self._tensor(rewards).reshape(-1)
-        if next_obs.ndim != 2 or next_obs.shape[0] != rewards.shape[0] or rewards.shape[0] == 0:
-            raise ValueError(f"infer_z: need next_obs [K, obs_dim] and rewards [K] with K >= 1, got "
-                             f"{tuple(next_obs.shape)} and {tuple(rewards.shape)}")
-        z = torch.zeros(self.arch.z_dim, device=self.device)  # [d]
-        for i in range(0, rewards.shape[0], batch_size):
-            B = self.backward_map(self.normalize(next_obs[i:i + batch_size]))  # [k, d]
-            z += rewards[i:i + batch_size] @ B  # [k] @ [k, d] -> [d]
-        return z / rewards.shape[0]
-
-    @torch.no_grad()
-    def infer_z(self, next_obs: Tensor, rewards: Tensor, batch_size: int = 4096) -> Tensor:
-        """Eq. 3: z = sqrt(d) * normalize(mean_k r_k B(s'_k)); next_obs [K, obs_dim], rewards [K] -> [d]."""
-        return project_z(self.reward_embedding(next_obs, rewards, batch_size))
-
-    @torch.no_grad()
-    def infer_z_goal(self, goal_obs: Tensor) -> Tensor:
-        """Goal-reaching task: z = B(goal) (already on the sphere); goal_obs [obs_dim] -> [d]."""
-        return self.backward_map(self.normalize(self._tensor(goal_obs).reshape(1, -1)))[0]
-
-    @torch.no_grad()
-    def value(self, obs: Tensor, z: Tensor) -> Tensor:
-        """Q_z at the policy's own action: min_k F_k(s, pi(s, z), z)^T z (the actor's objective); obs [n, obs_dim],
-        z [d] -> [n]."""
-        obs, z = self.normalize(self._tensor(obs)), self._tensor(z)
-        if z.ndim == 1:
-            z = z.expand(obs.shape[0], -1)  # [n, d]
-        F_out = self.forward_map(obs, self.actor(obs, z), z)  # [2, n, d]
-        return (F_out * z).sum(-1).amin(0)  # [n]
-
-    @torch.no_grad()
-    def act(self, obs: Tensor, z: Tensor) -> Tensor:
-        """Mean action of pi_z (no noise); obs [n, obs_dim], z [d] or [n, d] -> [n, action_dim]."""
-        obs, z = self.normalize(self._tensor(obs)), self._tensor(z)
-        if z.ndim == 1:
-            z = z.expand(obs.shape[0], -1)  # [n, d]
-        return self.actor(obs, z)
-
-
-def make_policy(model: FBModel, z: Tensor) -> Callable[[np.ndarray], np.ndarray]:
-    """numpy policy for the evaluation code: obs [n, obs_dim] (or [obs_dim]) float32 -> actions [n, action_dim]."""
-    z = torch.as_tensor(z, dtype=torch.float32, device=model.device).reshape(-1)
-
-    def policy(obs: np.ndarray) -> np.ndarray:
-        obs = np.asarray(obs, dtype=np.float32)
-        single = obs.ndim == 1
-        action = model.act(obs.reshape(1, -1) if single else obs, z).cpu().numpy()
-        return action[0] if single else action
-
-    return policy
-
-
-PIECE_KEYS = ("from", "to", "code", "cpu", "cpu_count", "torch_threads", "cuda")
-"""what a model file keeps of each training piece: no wall times, so identical runs give identical files"""
-
-
-def save_model(model: FBModel, path, pieces: list[dict] | None = None) -> Path:
-    """Save the final weights with the architecture (and the training pieces' `PIECE_KEYS`) as a plain dict
-    (atomic); the checkpoint keeps the pieces' wall times too."""
-    state = {"format": MODEL_FORMAT, "arch": dataclasses.asdict(model.arch), "state_dict": model.state_dict()}
-    if pieces is not None:
-        state["pieces"] = [{k: p.get(k) for k in PIECE_KEYS} for p in pieces]
-    return save_checkpoint(path, state)
-
-
-def train_pieces(path) -> list[dict]:
-    """The pieces a checkpoint or model file records: one dict per training call that made updates, with
-    `from`/`to` (update range), `code` (`common.code_digest` of the training code), `cpu`, `torch_threads`,
-    `cuda`, `started` (UTC) and `seconds`. Files written before pieces were recorded give []."""
-    return list(load_checkpoint(path, map_location="cpu").get("pieces", []))
-
-
-def load_model(path, map_location: str | torch.device = "cpu") -> FBModel:
-    """Rebuild an FBModel from `save_model` output (torch.load with weights_only=True)."""
-    state = load_checkpoint(path, map_location=map_location)
-    if not isinstance(state, dict) or state.get("format") != MODEL_FORMAT:
-        raise ValueError(f"{path}: not an FB model file (expected format {MODEL_FORMAT!r})")
-    model = FBModel(from_dict(FBArch, state["arch"], "arch"))
-    weights = {"obs_loc": model.obs_loc, "obs_scale": model.obs_scale, **state["state_dict"]}  # older files: identity
-    model.load_state_dict(weights)
-    return model.to(map_location)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -452,7 +234,11 @@ class FBAgent:
             self.model = FBModel(cfg.arch)
             if cfg.init == "orthogonal":
                 orthogonal_init(self.model)
+        if cfg.actor_ema > 0:  # the averaged actor starts as the online one (no random draw: init unchanged)
+            self.model.actor_avg = copy.deepcopy(self.model.actor).requires_grad_(False)
         self.model.to(self.device)
+        self._updates = 0  # F/B steps so far (the actor_every phase; `train` sets it from the checkpoint's step)
+        self._last_actor_loss = torch.zeros((), device=self.device)
         self.target_forward = copy.deepcopy(self.model.forward_map).requires_grad_(False)
         self.target_backward = copy.deepcopy(self.model.backward_map).requires_grad_(False)
         fb_params = [*self.model.forward_map.parameters(), *self.model.backward_map.parameters()]
@@ -495,6 +281,9 @@ class FBAgent:
             z = sample_train_z(self.model.backward_map, obs, cfg.z_mix_ratio, generator)  # [n, d]
         noise = cfg.policy_noise * torch.randn(n, act_dim, generator=generator, device=generator.device)  # [n, a]
         noise_pi = cfg.policy_noise * torch.randn(n, act_dim, generator=generator, device=generator.device)  # [n, a]
+        # extra actor steps draw their noise after the step's usual draws, so actor_steps = 1 keeps the stream
+        extra = [cfg.policy_noise * torch.randn(n, act_dim, generator=generator, device=generator.device)
+                 for _ in range(cfg.actor_steps - 1)]  # each [n, a]
 
         # FB update: measure loss + orthonormality, one Adam step on F and B.
         fb, ortho = self._fb_losses(obs, action, next_obs, z, noise)
@@ -504,21 +293,29 @@ class FBAgent:
             nn.utils.clip_grad_value_(self._online, cfg.grad_clamp)
         self.fb_opt.step()
 
-        # Actor update with the just-updated F, frozen: gradients only flow through the action.
-        F.requires_grad_(False)
-        try:
-            loss_pi = self._actor_loss(obs, z, noise_pi)
-            self.actor_opt.zero_grad(set_to_none=True)
-            loss_pi.backward()
-            if cfg.grad_clamp is not None:
-                nn.utils.clip_grad_value_(list(pi.parameters()), cfg.grad_clamp)
-            self.actor_opt.step()
-        finally:
-            F.requires_grad_(True)
+        # Actor update with the just-updated F, frozen: gradients only flow through the action. With
+        # actor_every = m it runs on every m-th step only (the noise is drawn anyway, so the stream is the same).
+        self._updates += 1
+        loss_pi = self._last_actor_loss  # a skipped actor step reports the last one's loss
+        if self._updates % cfg.actor_every == 0:
+            F.requires_grad_(False)
+            try:
+                for eps in [noise_pi, *extra]:
+                    loss_pi = self._actor_loss(obs, z, eps)
+                    self.actor_opt.zero_grad(set_to_none=True)
+                    loss_pi.backward()
+                    if cfg.grad_clamp is not None:
+                        nn.utils.clip_grad_value_(list(pi.parameters()), cfg.grad_clamp)
+                    self.actor_opt.step()
+            finally:
+                F.requires_grad_(True)
+            self._last_actor_loss = loss_pi.detach()
 
         # Polyak update of the target F and B: target <- target + tau (online - target).
         with torch.no_grad():
             torch._foreach_lerp_(self._target, self._online, cfg.tau)
+            if self.model.actor_avg is not None:  # the acting copy: avg <- avg + actor_ema (online - avg)
+                torch._foreach_lerp_(list(self.model.actor_avg.parameters()), list(pi.parameters()), cfg.actor_ema)
         return torch.stack([fb.detach(), ortho.detach(), loss_pi.detach()])
 
     # The two graph-building computations of an update: tensors in, tensors out (`compile` compiles each).
@@ -554,9 +351,11 @@ class FBAgent:
     def state_dict(self) -> dict:
         return {"model": self.model.state_dict(), "target_forward": self.target_forward.state_dict(),
                 "target_backward": self.target_backward.state_dict(), "fb_opt": self.fb_opt.state_dict(),
-                "actor_opt": self.actor_opt.state_dict()}
+                "actor_opt": self.actor_opt.state_dict(), "last_actor_loss": self._last_actor_loss.cpu()}
 
     def load_state_dict(self, state: dict) -> None:
+        if "last_actor_loss" in state:  # older checkpoints: 0, the logged loss of a skipped actor step only
+            self._last_actor_loss = state["last_actor_loss"].to(self.device)
         self.model.load_state_dict(state["model"])
         self.target_forward.load_state_dict(state["target_forward"])
         self.target_backward.load_state_dict(state["target_backward"])
@@ -579,8 +378,18 @@ def _flat(d: dict, prefix: str = "") -> dict:
     return out
 
 
+NEUTRAL = {"actor_ema": 0.0, "actor_every": 1, "actor_steps": 1}
+"""settings added after runs were stored, at the value that leaves training as it was: left out of run keys and
+config checks at that value, so the stored runs keep their folders and resume"""
+
+
+def config_key(cfg_dict: dict) -> dict:
+    """The config as it keys a run: `NEUTRAL` settings at their neutral value left out."""
+    return {k: v for k, v in cfg_dict.items() if not (k in NEUTRAL and v == NEUTRAL[k])}
+
+
 def _config_diff(saved: dict, cfg: FBConfig) -> list[str]:
-    a, b = _flat(saved), _flat(to_dict(cfg))
+    a, b = _flat(config_key(saved)), _flat(config_key(to_dict(cfg)))
     for k in EXTENDABLE_KEYS:  # a longer run continues a shorter one
         a.pop(k, None), b.pop(k, None)
     return [f"{k}: checkpoint {a.get(k, '<missing>')!r} != config {b.get(k, '<missing>')!r}"
@@ -606,7 +415,7 @@ def data_fingerprint(data: dict[str, np.ndarray]) -> str:
 
 def stage_run_dir(cfg: FBConfig, data: dict[str, np.ndarray], root: str | Path = "data/checkpoints") -> Path:
     """The fb@<seed> stage's checkpoint folder: keyed on the config (`num_steps` aside) and the data's content."""
-    return common.run_dir(root, f"fb_seed{cfg.seed}", to_dict(cfg), data_fingerprint(data))
+    return common.run_dir(root, f"fb_seed{cfg.seed}", config_key(to_dict(cfg)), data_fingerprint(data))
 
 
 def _dataset(cfg: FBConfig, data: dict, device: torch.device) -> dict[str, Tensor]:
@@ -669,6 +478,7 @@ def train(cfg: FBConfig, data: dict[str, np.ndarray], out_dir, *, eval_fn: Calla
         agent.load_state_dict(state["agent"])
         gen.set_state(state["generator"])
         step, curve = state["step"], list(state["curve"])
+        agent._updates = step
         check_not_longer(ckpt_path, step, cfg.num_steps)
         loss_sum.copy_(state["loss_sum"])
         loss_count = state["loss_count"]

@@ -128,8 +128,9 @@ plt.show()
 
 # %%
 goal_z = {t: model.infer_z_goal(np.array([*envs.TARGETS[t], 0.0, 0.0], dtype=np.float32)) for t in envs.TASKS}
-reward_z, reward_returns = cfb.train_context_returns(model, LABELS, ENV, EVAL.rollouts, EVAL.eval_seed)  # Eq. 3
-goal_returns = ev.evaluate_tasks(lambda t: fb_lib.make_policy(model, goal_z[t]), "train", envs.TASKS,
+reward_z, reward_returns = cfb.train_context_returns(model, LABELS, ENV, EVAL.rollouts, EVAL.eval_seed,
+                                                     EVAL.fb_action)  # Eq. 3
+goal_returns = ev.evaluate_tasks(lambda t: fb_lib.make_policy(model, goal_z[t], EVAL.fb_action), "train", envs.TASKS,
                                  EVAL.rollouts, EVAL.eval_seed, ENV)
 rng = np.random.default_rng(0)
 random_returns = ev.evaluate_tasks(lambda t: (lambda o: rng.uniform(-1, 1, (len(o), 2))), "train", envs.TASKS,
@@ -150,7 +151,7 @@ table.round(1)
 # %%
 fig, axes = plt.subplots(1, 4, figsize=(10, 2.8))
 for ax, task in zip(axes, envs.TASKS):
-    out = ev.rollout(fb_lib.make_policy(model, reward_z[task]), "train", task, 5, EVAL.eval_seed,
+    out = ev.rollout(fb_lib.make_policy(model, reward_z[task], EVAL.fb_action), "train", task, 5, EVAL.eval_seed,
                      ENV.reward, ENV.dense_margin, record=True)
     plots.draw_maze(ax, envs.get_context("train"), task, title=f"{task}\nIQM {ev.iqm(reward_returns[task]):.0f}")
     plots.trajectories(ax, out["obs"][..., :2], color="#8e44ad")

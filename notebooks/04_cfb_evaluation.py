@@ -61,7 +61,7 @@ LABELS = {s: cfb_lib.inference_labels(TRAIN, K, s) for s in SEEDS}  # the same s
 
 def policy(seed, task, classifier=None, labels=None):
     return cfb_lib.task_policy(models[seed], LABELS[seed] if labels is None else labels, task, ENV, classifier,
-                               CFB.delta_r_scale)
+                               CFB.delta_r_scale, EVAL.fb_action)
 
 
 # %% [markdown]
@@ -185,7 +185,7 @@ scale_rows = []
 for s in SEEDS:
     for ctx in TEST:
         for scale in CFB.scale_ablation:
-            pol = cfb_lib.task_policy(models[s], LABELS[s], ctx.task, ENV, clfs[(ctx.name, s)], scale)
+            pol = cfb_lib.task_policy(models[s], LABELS[s], ctx.task, ENV, clfs[(ctx.name, s)], scale, EVAL.fb_action)
             r = ev.evaluate(pol, ctx, ctx.task, EVAL.rollouts, EVAL.eval_seed, ENV.reward, ENV.dense_margin)
             scale_rows += [{**rec, "delta_r_scale": scale} for rec in ev.return_records("CFB", ctx.name, ctx.task, s, r)]
 scale_returns = pd.DataFrame(scale_rows)

@@ -287,3 +287,12 @@ def test_cfb_config_needs_positive_oracle_penalties():
     for bad in ([], [1.0, 0.0]):
         with pytest.raises(ValueError, match="oracle_penalties"):
             cfb.CFBConfig(oracle_penalties=bad)
+
+
+def test_dynamics_oracle_replays_the_held_action():
+    from cfb_lib import data as data_
+
+    ds = data_.collect("train", 500, n_envs=1, seed=1, agent="random", progress=False, action_repeat=4)
+    args = (ds.observation[:50], ds.action[:50], ds.next_observation[:50])
+    assert not cfb.DynamicsOracle("train", action_repeat=4).changed(*args).any()
+    assert cfb.DynamicsOracle("train").changed(*args).mean() > 0.9  # one physics step does not reach s'

@@ -281,3 +281,22 @@ def test_test_starts_apply_to_test_contexts_only_and_keep_spawn_collections_unch
     assert not ((first >= envs.SPAWN_LOW) & (first <= envs.SPAWN_HIGH)).all(axis=1).all()
     with pytest.raises(ValueError, match="test_starts"):
         data.DataConfig(test_starts="random")
+
+
+def test_collect_with_action_repeat_records_decisions(tmp_path):
+    from cfb_lib import envs as envs_
+
+    ds = data.collect("train", 1000, n_envs=2, seed=0, agent="random", progress=False, action_repeat=2)
+    assert len(ds) == 1000 and ds.step.max() == 499 and ds.meta["action_repeat"] == 2
+    same_ep = ds.episode[1:] == ds.episode[:-1]
+    np.testing.assert_array_equal(ds.next_observation[:-1][same_ep], ds.observation[1:][same_ep])
+    env = envs_.make("train", seed=0)
+    physics = env.physics
+    for i in (0, 10, 700):  # each transition is two physics steps with the action held
+        with physics.reset_context():
+            physics.set_state(ds.observation[i].astype(np.float64))
+        physics.set_control(ds.action[i].astype(np.float64))
+        physics.step()
+        physics.step()
+        np.testing.assert_allclose(physics.get_state(), ds.next_observation[i], atol=1e-6)
+    assert "action_repeat" not in data.collect("train", 1000, n_envs=1, agent="random", progress=False).meta

@@ -64,7 +64,7 @@ def test_code_digest_follows_the_code_a_module_runs(scratch_lib):
     the layout do not."""
     base = common.code_digest(["data"])
     assert base == common.code_digest(["data"], lib=LIB)  # the copy holds the same code
-    scratch_lib.edit("td7", "    return x / x.abs()", "    return 2 * x / x.abs()")  # not imported by data
+    scratch_lib.edit("td7_nets", "    return x / x.abs()", "    return 2 * x / x.abs()")  # not imported by data
     scratch_lib.edit("data", '"""Reward-free exploration', '# a new comment\n"""Reward-free, exploration')
     scratch_lib.edit("rnd", "import dataclasses\n", "import dataclasses\n\n\n")
     assert common.code_digest(["data"]) == base

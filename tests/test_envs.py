@@ -267,3 +267,33 @@ def test_free_starts_cover_the_reachable_free_space_and_spawn_starts_are_unchang
     assert ctx.free_mask(obs[None, :2]).all() and np.all(obs[2:] == 0)
     with pytest.raises(ValueError, match="episode starts"):
         envs.make(ctx, "reach_top_right", starts="anywhere")
+
+
+def test_action_repeat_holds_the_action_and_sums_the_rewards():
+    k = 4
+    held = envs.VectorEnv("train", "reach_top_left", n=2, seed=5, action_repeat=k)
+    single = envs.VectorEnv("train", "reach_top_left", n=2, seed=5)
+    o_held, o_single = held.reset(), single.reset()
+    np.testing.assert_array_equal(o_held, o_single)
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        a = rng.uniform(-1, 1, (2, 2))
+        o_held, r_held, _ = held.step(a)
+        total = np.zeros(2)
+        for _ in range(k):
+            o_single, r, _ = single.step(a)
+            total += r
+        np.testing.assert_array_equal(o_held, o_single)
+        np.testing.assert_allclose(r_held, total)
+    assert envs.decisions_per_episode(k) == 250
+    steps, last = 3, False
+    while not last:
+        _, _, last = held.step(np.zeros((2, 2)))
+        steps += 1
+    assert steps == 250  # an episode is still 20 s
+
+
+@pytest.mark.parametrize("k", [0, 3, 2.0, True])
+def test_action_repeat_must_divide_the_episode(k):
+    with pytest.raises(ValueError, match="action_repeat"):
+        envs.VectorEnv("train", n=1, action_repeat=k)

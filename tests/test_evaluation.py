@@ -175,3 +175,16 @@ def test_calibration_table_computes_every_reward_form_from_the_same_rollouts():
             assert row[f"{c}_d40"] >= row[f"{c}_d5"]  # a wider margin pays at least as much on every step
     tl = next(r for r in rows if r["task"] == "reach_top_left")
     assert tl["straight_d5"] < tl["planner_d5"]  # the obstacle costs the straight line
+
+
+def test_action_repeat_keeps_returns_on_the_same_scale():
+    from cfb_lib import evaluation as ev_
+
+    push = lambda o: np.tile([1.0, -0.3], (len(o), 1))  # noqa: E731  a constant action: same physics either way
+    r1 = ev_.evaluate(push, "train", "reach_top_left", 2, 7)
+    r4 = ev_.evaluate(push, "train", "reach_top_left", 2, 7, action_repeat=4)
+    np.testing.assert_allclose(r1, r4)
+    out = ev_.rollout(push, "train", "reach_top_left", 1, 7, record=True, action_repeat=4)
+    assert out["obs"].shape == (1, 251, 4) and out["actions"].shape == (1, 250, 2)
+    with pytest.raises(ValueError, match="action_repeat"):
+        ev_.EnvConfig(action_repeat=3)

@@ -359,7 +359,8 @@ def test_other_data_gets_a_new_run_folder_and_is_never_resumed(tmp_path):
     cfg = tiny_cfg(num_steps=20)
     data, other = toy_data(seed=0), toy_data(seed=1)
     run_a, run_b = fb.stage_run_dir(cfg, data, tmp_path), fb.stage_run_dir(cfg, other, tmp_path)  # the fb stage's
-    assert run_a == common.run_dir(tmp_path, f"fb_seed{cfg.seed}", fb.to_dict(cfg), fb.data_fingerprint(data))
+    assert run_a == common.run_dir(tmp_path, f"fb_seed{cfg.seed}", fb.config_key(fb.to_dict(cfg)),
+                                   fb.data_fingerprint(data))
     assert run_a != run_b  # other data: a new folder, the old one is left alone
     assert fb.stage_run_dir(dataclasses.replace(cfg, num_steps=99), data, tmp_path) == run_a  # longer: continues
     assert fb.data_fingerprint(toy_data(seed=0)) == fb.data_fingerprint(data)  # same content, same folder
@@ -564,3 +565,106 @@ def test_compiled_update_matches_eager_and_shares_the_run(tmp_path):
     fb.train(tiny_cfg(num_steps=10), data, tmp_path, progress=False)
     fb.train(tiny_cfg(num_steps=20, compile=True), data, tmp_path, progress=False)
     assert [(p["from"], p["to"]) for p in fb.train_pieces(tmp_path / "checkpoint.pt")] == [(0, 10), (10, 20)]
+
+
+# ---------------------------------------------------------------------------------------------- actor levers
+
+def _params(module):
+    return [p.detach().clone() for p in module.parameters()]
+
+
+def _same(a, b) -> bool:
+    return all(torch.equal(x, y) for x, y in zip(a, b))
+
+
+def test_actor_every_skips_the_actor_step_and_keeps_the_random_stream():
+    agents = {m: fb.FBAgent(tiny_cfg(actor_every=m)) for m in (1, 2)}
+    gens = {m: torch.Generator().manual_seed(0) for m in (1, 2)}
+    a0 = _params(agents[2].model.actor)
+    agents[1].update(*_batch(), gens[1])
+    agents[2].update(*_batch(), gens[2])
+    assert _same(_params(agents[2].model.actor), a0)  # step 1 of 2: no actor step
+    assert not _same(_params(agents[1].model.actor), a0)
+    assert _same(_params(agents[1].model.forward_map), _params(agents[2].model.forward_map))  # same F step
+    assert torch.equal(gens[1].get_state(), gens[2].get_state())  # the same draws were made
+    agents[2].update(*_batch(seed=1), gens[2])
+    assert not _same(_params(agents[2].model.actor), a0)  # step 2 of 2: the actor moves
+
+
+def test_actor_steps_takes_more_actor_steps_on_the_same_fb_step():
+    one, two = fb.FBAgent(tiny_cfg()), fb.FBAgent(tiny_cfg(actor_steps=2))
+    one.update(*_batch(), torch.Generator().manual_seed(0))
+    two.update(*_batch(), torch.Generator().manual_seed(0))
+    assert _same(_params(one.model.forward_map), _params(two.model.forward_map))
+    assert not _same(_params(one.model.actor), _params(two.model.actor))
+    assert two.actor_opt.state_dict()["state"][0]["step"].item() == 2  # two Adam steps on the actor
+    assert one.actor_opt.state_dict()["state"][0]["step"].item() == 1
+
+
+def test_actor_ema_averages_the_actor_and_never_enters_training(tmp_path):
+    plain = fb.train(tiny_cfg(num_steps=12), toy_data(), tmp_path / "plain", progress=False)
+    avg = fb.train(tiny_cfg(num_steps=12, actor_ema=0.25), toy_data(), tmp_path / "ema", progress=False)
+    for name in ("forward_map", "backward_map", "actor"):  # training is the same with and without the copy
+        assert _same(_params(getattr(plain, name)), _params(getattr(avg, name)))
+    assert plain.actor_avg is None and avg.actor_avg is not None
+    assert not _same(_params(avg.actor_avg), _params(avg.actor))
+    loaded = fb.load_model(tmp_path / "ema" / "model.pt")
+    assert loaded.default_action == "average" and fb.load_model(tmp_path / "plain" / "model.pt").default_action == "actor"
+    obs, z = torch.as_tensor(toy_data(5)["observation"]), fb.sample_sphere(1, 8, torch.Generator().manual_seed(1))[0]
+    assert torch.allclose(loaded.act(obs, z), avg.actor_avg(obs, z.expand(5, -1)))
+    assert torch.allclose(loaded.act(obs, z, "actor"), avg.actor(obs, z.expand(5, -1)))
+    with pytest.raises(ValueError, match="no averaged actor"):
+        plain.act(obs, z, "average")
+
+
+def test_actor_ema_one_step_is_the_polyak_formula():
+    agent = fb.FBAgent(tiny_cfg(actor_ema=0.1))
+    before = _params(agent.model.actor)
+    assert _same(_params(agent.model.actor_avg), before)  # starts as the online actor
+    agent.update(*_batch(), torch.Generator().manual_seed(0))
+    for a, p0, p1 in zip(agent.model.actor_avg.parameters(), before, agent.model.actor.parameters()):
+        torch.testing.assert_close(a, p0 + 0.1 * (p1 - p0))
+
+
+def test_actor_every_resumes_exactly(tmp_path):
+    cfg = tiny_cfg(num_steps=15, actor_every=2, checkpoint_every=5, actor_ema=0.1)
+    whole = fb.train(cfg, toy_data(), tmp_path / "whole", progress=False)
+    fb.train(cfg, toy_data(), tmp_path / "pieces", progress=False, stop_after=5)  # stops on an odd update
+    pieces = fb.train(cfg, toy_data(), tmp_path / "pieces", progress=False)
+    assert _same(_params(whole), _params(pieces))
+    assert (tmp_path / "whole" / "curve.csv").read_text() == (tmp_path / "pieces" / "curve.csv").read_text()
+
+
+def test_greedy_action_is_the_argmax_of_the_critic_over_grid_and_actor():
+    model = FBModel(FBArch(**TINY_ARCH))
+    obs = torch.as_tensor(toy_data(6)["observation"])
+    z = fb.sample_sphere(1, 8, torch.Generator().manual_seed(2))[0]
+    a = model.act(obs, z, "greedy")  # [6, 2]
+    g = torch.linspace(-1, 1, fb.GREEDY_GRID)
+    grid = torch.stack(torch.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
+    with torch.no_grad():
+        for i in range(len(obs)):
+            cand = torch.cat([grid, model.act(obs[i:i + 1], z)])  # [50, 2]
+            q = (model.forward_map(obs[i].expand(len(cand), -1), cand, z.expand(len(cand), -1)) * z).sum(-1).amin(0)
+            torch.testing.assert_close(a[i], cand[q.argmax()])
+    with pytest.raises(ValueError, match="unknown FB action"):
+        fb.make_policy(model, z, "best")
+
+
+def test_new_levers_at_their_neutral_values_keep_the_stored_runs_folders(tmp_path):
+    from cfb_lib import common
+    from cfb_lib.config import to_dict
+
+    cfg, data = tiny_cfg(), toy_data()
+    old = {k: v for k, v in to_dict(cfg).items() if k not in fb.NEUTRAL}  # a config from before the levers
+    assert fb.stage_run_dir(cfg, data, tmp_path) == common.run_dir(tmp_path, "fb_seed3", old, fb.data_fingerprint(data))
+    assert fb.stage_run_dir(tiny_cfg(actor_every=2), data, tmp_path) != fb.stage_run_dir(cfg, data, tmp_path)
+    assert fb._config_diff(old, cfg) == []
+    assert fb._config_diff(old, tiny_cfg(actor_ema=0.1)) == ["actor_ema: checkpoint '<missing>' != config 0.1"]
+
+
+@pytest.mark.parametrize("kw, msg", [({"actor_every": 0}, "actor_every"), ({"actor_steps": 1.5}, "actor_steps"),
+                                     ({"actor_ema": 1.0}, "actor_ema")])
+def test_actor_lever_errors_name_the_setting(kw, msg):
+    with pytest.raises(ValueError, match=msg):
+        tiny_cfg(**kw)

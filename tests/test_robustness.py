@@ -430,3 +430,34 @@ def test_the_paper_profile_keeps_the_papers_fb_and_td7_settings():
         for f in dataclasses.fields(ref):
             if f.name not in skip:
                 assert getattr(cfg, f.name) == getattr(ref, f.name), (type(ref).__name__, f.name)
+
+
+def test_an_action_repeat_the_stages_do_not_follow_is_refused_not_ignored():
+    p = params()
+    p["env"]["action_repeat"] = 4
+    assert "env.action_repeat" in check_error(p)
+    p["env"]["action_repeat"] = 3
+    assert "action_repeat" in check_error(p)  # not a divisor of the episode
+
+
+def test_fb_action_reaches_the_fb_and_cfb_policies():
+    """evaluation.fb_action is what the cfb stage's policies act with (a typo is refused)."""
+    import numpy as np
+    import torch
+
+    from cfb_lib import data, evaluation as ev, fb
+
+    model = fb.FBModel(fb.FBArch(z_dim=8, preprocessor_hidden_dim=16, preprocessor_output_dim=16, f_hidden_dim=16,
+                                 b_hidden_dim=16, actor_hidden_dim=16))
+    rng = np.random.default_rng(0)
+    obs = rng.uniform(-0.3, 0.3, (64, 4)).astype(np.float32)
+    labels = data.Dataset(obs, rng.uniform(-1, 1, (64, 2)).astype(np.float32), obs, np.zeros(64, np.int32),
+                          np.zeros(64, np.int32))
+    env = ev.EnvConfig()
+    acts = {a: cfb.task_policy(model, labels, "reach_top_left", env, action=a)(obs[:8]) for a in ("actor", "greedy")}
+    z = cfb.task_z(model, labels, "reach_top_left", env)
+    np.testing.assert_allclose(acts["greedy"], model.act(torch.as_tensor(obs[:8]), z, "greedy").numpy())
+    assert not np.allclose(acts["actor"], acts["greedy"])
+    p = params()
+    p["evaluation"]["fb_action"] = "greedyy"
+    assert "fb_action" in check_error(p)

@@ -11,7 +11,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from cfb_lib import td7
+from cfb_lib import td7, td7_agent
 from cfb_lib.config import ConfigError, from_dict
 
 
@@ -589,7 +589,7 @@ def test_nonfinite_loss_names_step(tmp_path, monkeypatch):
         loss = real(td, min_priority)
         return loss * float("nan") if calls["n"] == 3 else loss
 
-    monkeypatch.setattr(td7, "lap_huber", nan_on_third)
+    monkeypatch.setattr(td7_agent, "lap_huber", nan_on_third)  # where TD7Agent looks it up
     with pytest.raises(FloatingPointError, match=r"critic_loss at step 3"):
         td7.train(tiny_cfg(log_every=5, checkpoint_every=100), random_data(), tmp_path, progress=False)
     assert not (tmp_path / "checkpoint.pt").exists()  # nothing non-finite was saved

@@ -1,0 +1,301 @@
+"""Screening of FB's structural levers, side by side on the same data (docs/fb_study.md, "Lever screening").
+
+    python benchmarks/fb_screen.py collect --action-repeat 4          # the train data of the time-scale arms
+    python benchmarks/fb_screen.py train default --seed 0             # one arm, one seed, to --steps (60k)
+    python benchmarks/fb_screen.py train lr_actor --seed 1 --steps 150000   # continue an arm further
+    python benchmarks/fb_screen.py train my_pair --seed 0 --set fb.actor_every=2 --set env.action_repeat=4
+    python benchmarks/fb_screen.py report                              # table + figure of every finished run
+
+An *arm* is the default profile's `env` and `fb` sections with some settings changed (`ARMS`, or any name
+with `--set section.key=value`, dotted keys reach `fb.arch`). Every arm also keeps a Polyak-averaged actor
+(`SCREEN_FB["actor_ema"]`), which never enters training, so the averaged-actor lever is measured inside
+every run, and the critic-greedy action (`fb.ACTIONS`) is an evaluation option of every run. An arm with
+`env.action_repeat` k > 1 trains on its own train dataset, collected by the same RND agent deciding every
+k physics steps (`collect`), and is evaluated with the same k.
+
+Runs live in `data/study/fb_screen/<arm>_seed<s>/` (resumable checkpoint every 5k updates, learning curve
+with 5-episode evaluations of the three actions every 10k, snapshots every 30k); `arm.json` records the
+settings. `report` evaluates the last snapshot of each run (or `--update`): the four train tasks with
+`evaluation.rollouts` episodes per action, the value maps' ascent share and Spearman ρ, and the true-Δr
+ceiling in `top_left` (penalties 0.1 / 0.3 / 1 / 10) against FB there. It writes `results/fb_screen/
+screen.csv` (one row per run), `summary.csv` (IQM over seeds' pooled episodes with 95 % CIs per arm) and
+`figures/fb_screen.{png,pdf}` (curves per arm and task). Each report point is cached (keyed on the model's
+bytes), so a re-run evaluates only new snapshots.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from cfb_lib import cfb, common, config, data, envs, evaluation as ev  # noqa: E402
+from cfb_lib import fb as fb_lib  # noqa: E402
+
+STUDY = ROOT / "data/study/fb_screen"
+RESULTS = ROOT / "results/fb_screen"
+CACHE = ROOT / "data/cache/fb_screen"
+ARMS: dict[str, list[str]] = {
+    "default": [],
+    "action_repeat4": ["env.action_repeat=4"],
+    "lr_actor": ["fb.lr_actor=1.0e-4"],
+    "actor_every2": ["fb.actor_every=2"],
+    "actor_steps2": ["fb.actor_steps=2"],
+    "discount995": ["fb.discount=0.995"],
+    "z_dim50": ["fb.arch.z_dim=50"],
+}
+"""the levers of the screen, each alone (pairs are named on the command line with --set)"""
+SCREEN_FB = {"num_steps": 60_000, "eval_every": 10_000, "checkpoint_every": 5_000, "snapshot_every": 30_000,
+             "actor_ema": 0.001, "device": "cpu"}
+"""what every screening run shares: 60k updates, evaluations every 10k, an averaged actor (~1k-update window)"""
+PENALTIES = (0.1, 0.3, 1.0, 10.0)
+CEILING_CONTEXT = "top_left"
+
+
+def dataset_path(action_repeat: int) -> Path:
+    """The train dataset of an arm: the committed one, or this study's collection at another action repeat."""
+    return ROOT / "data/datasets/train.npz" if action_repeat == 1 else STUDY / f"train_ar{action_repeat}.npz"
+
+
+def arm_sections(P: dict, sets: list[str]) -> tuple[dict, dict]:
+    """(env section, fb section) of params.yaml with `section.key=value` settings applied."""
+    env, fbs = dict(P["env"]), dict(P["fb"])
+    for s in sets:
+        section, _, rest = s.partition(".")
+        if section not in ("env", "fb") or not rest:
+            raise SystemExit(f"--set {s!r}: settings are env.KEY=VALUE or fb.KEY=VALUE")
+        if section == "env":
+            env = config.apply_sets(env, [rest], "env")
+        else:
+            fbs = config.apply_sets(fbs, [rest], "fb")
+    return env, fbs
+
+
+def collect(P: dict, action_repeat: int) -> None:
+    """Collect the train context with the default profile's RND settings, each decision held k physics steps."""
+    cfg = config.from_dict(data.DataConfig, P["data"], "data")
+    ctx = envs.get_context("train", P)
+    t0 = time.perf_counter()
+    ds = data.collect_cached(ctx, cfg.train_steps, cfg, ROOT / "data/cache", progress=True, action_repeat=action_repeat)
+    path = dataset_path(action_repeat)
+    data.save_dataset(path, ds)
+    rec = {"action_repeat": action_repeat, "transitions": len(ds), "collection_seconds": ds.timing.get("seconds"),
+           "wall_seconds_this_run": round(time.perf_counter() - t0, 1),
+           "coverage": round(float(data.coverage(ds, ctx, cfg.coverage_cell)), 4), "timing": ds.timing}
+    common.write_json(RESULTS / f"collect_ar{action_repeat}.json", rec)
+    print(rec, flush=True)
+
+
+def run_setup(P: dict, arm: str, sets: list[str], seed: int, steps: int):
+    """(env config, eval config, FB config, train dataset, run folder) of one arm and seed."""
+    env_s, fb_s = arm_sections(P, sets)
+    env = config.from_dict(ev.EnvConfig, env_s, "env")
+    evc = config.from_dict(ev.EvalConfig, P["evaluation"], "evaluation")
+    cfg = config.from_dict(fb_lib.FBConfig, {**fb_s, **SCREEN_FB, "num_steps": steps, "seed": seed}, "fb")
+    path = dataset_path(env.action_repeat)
+    if not path.exists():
+        raise SystemExit(f"{path.relative_to(ROOT)} is missing: run `fb_screen.py collect --action-repeat "
+                         f"{env.action_repeat}` (or `make restore`)")
+    return env, evc, cfg, data.load_dataset(path), STUDY / f"{arm}_seed{seed}"
+
+
+def task_returns(model, zs: dict, env, episodes: int, seed: int) -> dict[str, dict[str, np.ndarray]]:
+    """{action: {task: returns [episodes]}} in the train context for each way of acting the model has."""
+    actions = [a for a in fb_lib.ACTIONS if a != "average" or model.actor_avg is not None]
+    return {a: ev.evaluate_tasks(lambda t, a=a: fb_lib.make_policy(model, zs[t], a), "train", envs.TASKS,
+                                 episodes, seed, env) for a in actions}
+
+
+def curve_fn(labels, env, evc, discount: float):
+    """Learning-curve evaluation: mean return per action and task (curve spawns), value-map ρ and ascent share."""
+
+    def eval_fn(model, step: int) -> dict:
+        zs = {t: cfb.task_z(model, labels, t, env) for t in envs.TASKS}
+        out = {f"{a}_{t}": float(np.mean(r)) for a, rets in
+               task_returns(model, zs, env, evc.curve_rollouts, evc.eval_seed + 1_000_000).items() for t, r in rets.items()}
+        for t in envs.TASKS:
+            value_fn = lambda o, t=t: model.value(o, zs[t]).cpu().numpy()  # noqa: E731
+            out[f"corr_{t}"] = ev.value_map_correlation(value_fn, "train", t, discount=discount)
+            out[f"ascent_{t}"] = ev.value_map_ascent(value_fn, "train", t)
+        return out
+
+    return eval_fn
+
+
+def train(P: dict, arm: str, sets: list[str], seed: int, steps: int) -> None:
+    env, evc, cfg, ds, run_dir = run_setup(P, arm, sets, seed, steps)
+    meta = run_dir / "arm.json"
+    if meta.exists() and common.read_json(meta)["sets"] != sets:
+        raise SystemExit(f"{meta.relative_to(ROOT)} records other settings {common.read_json(meta)['sets']}")
+    common.write_json(meta, {"arm": arm, "sets": sets, "seed": seed, "screen": SCREEN_FB})
+    labels = cfb.inference_labels(ds, cfg.inference_labels, seed)
+    t0 = time.perf_counter()
+    fb_lib.train(cfg, ds.arrays(), run_dir, eval_fn=curve_fn(labels, env, evc, cfg.discount), progress=True)
+    print(f"{arm} seed {seed}: {steps} updates, {(time.perf_counter() - t0) / 60:.1f} min this call "
+          f"({common.machine_info()['cpu']})", flush=True)
+
+
+def snapshots(run_dir: Path) -> dict[int, Path]:
+    out = {int(m.group(1)): p for p in run_dir.glob("model_*.pt") if (m := re.fullmatch(r"model_(\d+)\.pt", p.name))}
+    return dict(sorted(out.items()))
+
+
+def minutes(run_dir: Path, update: int) -> float:
+    """Training minutes of the pieces up to `update` (the snapshot's record), or NaN."""
+    pieces = fb_lib.train_pieces(run_dir / "checkpoint.pt") if (run_dir / "checkpoint.pt").exists() else []
+    secs = [p.get("seconds", np.nan) for p in pieces if p["to"] <= update]
+    return round(float(np.sum(secs)) / 60, 1) if secs else float("nan")
+
+
+def report_point(P: dict, run_dir: Path, update: int) -> dict:
+    """The ranking measures of one run's snapshot (cached on the model's bytes)."""
+    arm = common.read_json(run_dir / "arm.json")
+    model_path = snapshots(run_dir)[update]
+    env, evc, cfg, ds, _ = run_setup(P, arm["arm"], arm["sets"], arm["seed"], update)
+    key = {"model": common.file_digest(model_path), "env": str(env), "eval": str(evc), "penalties": PENALTIES,
+           "code": common.code_digest(["cfb", "fb", "evaluation"])}
+    path = CACHE / f"{run_dir.name}_{update}_{common.config_hash(key)}.json"
+    if path.exists():
+        return common.read_json(path)
+    t0 = time.perf_counter()
+    model = fb_lib.load_model(model_path)
+    labels = cfb.inference_labels(ds, cfg.inference_labels, arm["seed"])
+    zs = {t: cfb.task_z(model, labels, t, env) for t in envs.TASKS}
+    rec = {"run": run_dir.name, "arm": arm["arm"], "sets": arm["sets"], "seed": arm["seed"], "update": update,
+           "returns": {a: {t: r.tolist() for t, r in rets.items()}
+                       for a, rets in task_returns(model, zs, env, evc.rollouts, evc.eval_seed).items()}}
+    for t in envs.TASKS:
+        value_fn = lambda o, t=t: model.value(o, zs[t]).cpu().numpy()  # noqa: E731
+        rec[f"ascent_{t}"] = ev.value_map_ascent(value_fn, "train", t)
+        rec[f"corr_{t}"] = ev.value_map_correlation(value_fn, "train", t, discount=cfg.discount)
+    ctx = envs.get_context(CEILING_CONTEXT, P)
+    ceiling = {}
+    for action in ("actor", model.default_action):
+        def rets(classifier=None):
+            z = cfb.task_z(model, labels, ctx.task, env, classifier)
+            return ev.evaluate(fb_lib.make_policy(model, z, action), ctx, ctx.task, evc.rollouts, evc.eval_seed,
+                               env.reward, env.dense_margin, env.action_repeat).tolist()
+        ceiling[action] = {"FB": rets(), **{str(p): rets(cfb.DynamicsOracle(ctx, p, action_repeat=env.action_repeat))
+                                            for p in PENALTIES}}
+    rec["ceiling"] = ceiling
+    rec["eval_seconds"] = round(time.perf_counter() - t0, 1)
+    rec["train_minutes"] = minutes(run_dir, update)
+    rec["machine"] = common.machine_info()["cpu"]
+    common.write_json(path, rec)
+    return rec
+
+
+def report(P: dict, update: int | None, reps: int) -> None:
+    rows, pooled = [], {}
+    for run_dir in sorted(p for p in STUDY.iterdir() if (p / "arm.json").exists()):
+        snaps = snapshots(run_dir)
+        u = update if update is not None else (max(snaps) if snaps else None)
+        if u not in snaps:
+            print(f"{run_dir.name}: no snapshot at {u}; skipped", flush=True)
+            continue
+        rec = report_point(P, run_dir, u)
+        row = {"run": rec["run"], "arm": rec["arm"], "seed": rec["seed"], "update": u,
+               "train_minutes": rec["train_minutes"], "machine": rec["machine"]}
+        for a, rets in rec["returns"].items():
+            for t, r in rets.items():
+                row[f"{a}:{t}"] = round(ev.iqm(np.asarray(r)), 1)
+                pooled.setdefault((rec["arm"], u, a, t), []).append(r)
+        row["ascent_mean"] = round(float(np.mean([rec[f"ascent_{t}"] for t in envs.TASKS])), 3)
+        row["corr_mean"] = round(float(np.mean([rec[f"corr_{t}"] for t in envs.TASKS])), 3)
+        for a, c in rec["ceiling"].items():
+            row[f"ceiling_{a}:FB"] = round(ev.iqm(np.asarray(c["FB"])), 1)
+            best = max(PENALTIES, key=lambda p: ev.iqm(np.asarray(c[str(p)])))
+            row[f"ceiling_{a}:best"] = round(ev.iqm(np.asarray(c[str(best)])), 1)
+            row[f"ceiling_{a}:best_penalty"] = best
+            pooled.setdefault((rec["arm"], u, f"ceiling_{a}", "FB"), []).append(c["FB"])
+            pooled.setdefault((rec["arm"], u, f"ceiling_{a}", "best"), []).append(c[str(best)])
+        rows.append(row)
+        print(row, flush=True)
+    if not rows:
+        raise SystemExit(f"no finished screening run under {STUDY.relative_to(ROOT)}")
+    table = pd.DataFrame(rows)
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    common.atomic_write_text(RESULTS / "screen.csv", table.to_csv(index=False))
+    summ = []
+    for (arm, u, a, t), runs in sorted(pooled.items()):
+        lo = ev.iqm_ci(np.asarray(runs), reps=reps, seed=0)
+        summ.append({"arm": arm, "update": u, "action": a, "task": t, "n_seeds": len(runs),
+                     "iqm": round(lo[0], 1), "ci_low": round(lo[1], 1), "ci_high": round(lo[2], 1)})
+    common.atomic_write_text(RESULTS / "summary.csv", pd.DataFrame(summ).to_csv(index=False))
+    plot_curves()
+    print(table.to_string(index=False))
+
+
+def plot_curves() -> None:
+    """figures/fb_screen.{png,pdf}: each arm's learning curve (mean over seeds of the 5-episode evaluations)
+    per train task, the online actor solid, the averaged actor dashed, the critic-greedy action dotted."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    curves = {}
+    for run_dir in sorted(p for p in STUDY.iterdir() if (p / "curve.csv").exists() and (p / "arm.json").exists()):
+        c = pd.read_csv(run_dir / "curve.csv")
+        if "actor_reach_top_left" not in c:
+            continue
+        curves.setdefault(common.read_json(run_dir / "arm.json")["arm"], []).append(c.dropna(subset=["actor_reach_top_left"]))
+    fig, axes = plt.subplots(1, 4, figsize=(16, 4), sharey=True)
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for i, (arm, cs) in enumerate(sorted(curves.items())):
+        c = pd.concat(cs).groupby("step").mean(numeric_only=True).reset_index()
+        for ax, t in zip(axes, envs.TASKS):
+            for a, ls in (("actor", "-"), ("average", "--"), ("greedy", ":")):
+                if f"{a}_{t}" in c:
+                    ax.plot(c["step"] / 1e3, c[f"{a}_{t}"], ls, color=colors[i % len(colors)],
+                            label=f"{arm} (n={len(cs)})" if (a == "actor" and t == envs.TASKS[0]) else None)
+    for ax, t in zip(axes, envs.TASKS):
+        ax.set_title(t.replace("_", " "))
+        ax.set_xlabel("updates (k)")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("return (mean of seeds, 5 episodes)")
+    axes[0].legend(fontsize=8, loc="upper left")
+    fig.suptitle("FB lever screen, train context: actor (solid), averaged actor (dashed), critic-greedy (dotted)")
+    fig.tight_layout()
+    for ext in ("png", "pdf"):
+        fig.savefig(ROOT / f"figures/fb_screen.{ext}", dpi=150)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    c = sub.add_parser("collect")
+    c.add_argument("--action-repeat", type=int, required=True)
+    t = sub.add_parser("train")
+    t.add_argument("arm")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--steps", type=int, default=SCREEN_FB["num_steps"])
+    t.add_argument("--set", action="append", default=None, metavar="SECTION.KEY=VALUE")
+    r = sub.add_parser("report")
+    r.add_argument("--update", type=int, default=None, help="the snapshot of every run (default: each run's last)")
+    r.add_argument("--bootstrap-reps", type=int, default=2000)
+    for p in (c, t, r):
+        p.add_argument("--params", default=str(ROOT / "params.yaml"))
+    a = ap.parse_args(argv)
+    P = config.load_params(a.params)
+    common.setup_torch(config.from_dict(common.RuntimeConfig, P["runtime"], "runtime"))
+    if a.cmd == "collect":
+        collect(P, a.action_repeat)
+    elif a.cmd == "train":
+        if a.set is None and a.arm not in ARMS:
+            raise SystemExit(f"unknown arm {a.arm!r} (arms: {', '.join(ARMS)}; or give --set)")
+        train(P, a.arm, a.set if a.set is not None else ARMS[a.arm], a.seed, a.steps)
+    else:
+        report(P, a.update, a.bootstrap_reps)
+
+
+if __name__ == "__main__":
+    main()
