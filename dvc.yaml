@@ -49,6 +49,7 @@ stages:
       params:
         - runtime
         - contexts.${key}
+        - env.action_repeat
         - data.train_steps
         - data.test_steps
         - data.n_envs

@@ -5,6 +5,7 @@
     python benchmarks/fb_screen.py train lr_actor --seed 1 --steps 150000   # continue an arm further
     python benchmarks/fb_screen.py train my_pair --seed 0 --set fb.actor_every=2 --set env.action_repeat=4
     python benchmarks/fb_screen.py report                              # table + figure of every finished run
+    python benchmarks/fb_screen.py status                              # where each run stands (updates, minutes)
 
 An *arm* is the default profile's `env` and `fb` sections with some settings changed (`ARMS`, or any name
 with `--set section.key=value`, dotted keys reach `fb.arch`). Every arm also keeps a Polyak-averaged actor
@@ -15,7 +16,8 @@ k physics steps (`collect`), and is evaluated with the same k.
 
 Runs live in `data/study/fb_screen/<arm>_seed<s>/` (resumable checkpoint every 5k updates, learning curve
 with 5-episode evaluations of the three actions every 10k, snapshots every 30k); `arm.json` records the
-settings. `report` evaluates the last snapshot of each run (or `--update`): the four train tasks with
+settings. The store keeps a run's curve, settings, pieces and last snapshot; its checkpoint only while the
+run is unfinished or among the candidates to continue (`.dvcignore` lists the dropped ones). `report` evaluates the last snapshot of each run (or `--update`): the four train tasks with
 `evaluation.rollouts` episodes per action, the value maps' ascent share and Spearman ρ, and the true-Δr
 ceiling in `top_left` (penalties 0.1 / 0.3 / 1 / 10) against FB there. It writes `results/fb_screen/
 screen.csv` (one row per run), `summary.csv` (IQM over seeds' pooled episodes with 95 % CIs per arm) and
@@ -119,8 +121,8 @@ def curve_fn(labels, env, evc, discount: float):
 
     def eval_fn(model, step: int) -> dict:
         zs = {t: cfb.task_z(model, labels, t, env) for t in envs.TASKS}
-        out = {f"{a}_{t}": float(np.mean(r)) for a, rets in
-               task_returns(model, zs, env, evc.curve_rollouts, evc.eval_seed + 1_000_000).items() for t, r in rets.items()}
+        curve = task_returns(model, zs, env, evc.curve_rollouts, evc.eval_seed + 1_000_000)
+        out = {f"{a}_{t}": float(np.mean(r)) for a, rets in curve.items() for t, r in rets.items()}
         for t in envs.TASKS:
             value_fn = lambda o, t=t: model.value(o, zs[t]).cpu().numpy()  # noqa: E731
             out[f"corr_{t}"] = ev.value_map_correlation(value_fn, "train", t, discount=discount)
@@ -150,7 +152,10 @@ def snapshots(run_dir: Path) -> dict[int, Path]:
 
 def minutes(run_dir: Path, update: int) -> float:
     """Training minutes of the pieces up to `update` (the snapshot's record), or NaN."""
-    pieces = fb_lib.train_pieces(run_dir / "checkpoint.pt") if (run_dir / "checkpoint.pt").exists() else []
+    try:
+        pieces = fb_lib.run_pieces(run_dir)  # the checkpoint's, or pieces.json where it is not kept
+    except FileNotFoundError:
+        pieces = []
     secs = [p.get("seconds", np.nan) for p in pieces if p["to"] <= update]
     return round(float(np.sum(secs)) / 60, 1) if secs else float("nan")
 
@@ -269,6 +274,22 @@ def plot_curves() -> None:
     plt.close(fig)
 
 
+def status() -> pd.DataFrame:
+    """One row per run folder: updates done, whether its checkpoint is here, training minutes and CPUs."""
+    rows = []
+    for run_dir in sorted(p for p in STUDY.iterdir() if (p / "arm.json").exists()):
+        try:
+            pieces = fb_lib.run_pieces(run_dir)
+        except FileNotFoundError:
+            pieces = []
+        rows.append({"run": run_dir.name, "updates": max((p["to"] for p in pieces), default=0),
+                     "checkpoint": (run_dir / "checkpoint.pt").exists(),
+                     "last_snapshot": max(snapshots(run_dir), default=None),
+                     "minutes": round(sum(p.get("seconds", 0.0) for p in pieces) / 60, 1),
+                     "cpus": ", ".join(sorted({p.get("cpu", "?") for p in pieces}))})
+    return pd.DataFrame(rows)
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -282,7 +303,8 @@ def main(argv: list[str] | None = None) -> None:
     r = sub.add_parser("report")
     r.add_argument("--update", type=int, default=None, help="the snapshot of every run (default: each run's last)")
     r.add_argument("--bootstrap-reps", type=int, default=2000)
-    for p in (c, t, r):
+    st = sub.add_parser("status")
+    for p in (c, t, r, st):
         p.add_argument("--params", default=str(ROOT / "params.yaml"))
     a = ap.parse_args(argv)
     P = config.load_params(a.params)
@@ -293,6 +315,8 @@ def main(argv: list[str] | None = None) -> None:
         if a.set is None and a.arm not in ARMS:
             raise SystemExit(f"unknown arm {a.arm!r} (arms: {', '.join(ARMS)}; or give --set)")
         train(P, a.arm, a.set if a.set is not None else ARMS[a.arm], a.seed, a.steps)
+    elif a.cmd == "status":
+        print(status().to_string(index=False))
     else:
         report(P, a.update, a.bootstrap_reps)
 

@@ -237,7 +237,7 @@ def fb_curve_eval(labels: "Dataset", env_cfg, eval_cfg, discount: float):
 
 def task_policy(model, labels: "Dataset", task: str, env_cfg, classifier=None, delta_r_scale: float = 1.0,
                 action: str | None = None):
-    """π_z for `task`, z from `task_z`; `action` as in `fb.FBModel.act` (evaluation.fb_action, shared by FB and CFB)."""
+    """π_z for `task`, z from `task_z`; `action` as in `fb.FBModel.act` (evaluation.fb_action: FB and CFB alike)."""
     from cfb_lib import fb
 
     return fb.make_policy(model, task_z(model, labels, task, env_cfg, classifier, delta_r_scale), action)

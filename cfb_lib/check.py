@@ -45,11 +45,7 @@ def check_params(params: dict, root: str | os.PathLike = ".") -> None:
         raise
     except ValueError as e:
         raise ConfigError(f"contexts: {e}") from e
-    env_cfg = from_dict(evaluation.EnvConfig, params["env"], "env")
-    if env_cfg.action_repeat != 1:  # the stages do not carry it yet: refuse rather than ignore it
-        raise ConfigError(f"env.action_repeat: {env_cfg.action_repeat} is measured by the FB lever screen "
-                          "(benchmarks/fb_screen.py) only; the pipeline's stages (collections, planner, classifiers, "
-                          "TD7, evaluation) run with 1 until it is adopted (docs/fb_study.md)")
+    from_dict(evaluation.EnvConfig, params["env"], "env")
     data_cfg = from_dict(data.DataConfig, params["data"], "data")
     if data_cfg.exorl_dir is not None:
         allowed = os.path.normpath(Path(root, EXORL_DIR).absolute())

@@ -31,13 +31,15 @@ def run(name: str, params_path: str | os.PathLike = "params.yaml", root: str | o
     ctx = envs.get_context(name, params)  # an unknown name fails naming the contexts there are
     common.setup_torch(config.from_dict(common.RuntimeConfig, params.get("runtime", {}), "runtime"))
     cfg = config.from_dict(data_lib.DataConfig, params.get("data", {}), "data")
+    action_repeat = envs.check_action_repeat(params.get("env", {}).get("action_repeat", 1))  # decisions held k steps
     steps = cfg.train_steps if ctx.name == "train" else cfg.test_steps
     exorl = ctx.name == "train" and cfg.exorl_dir
     jobs = [] if exorl else [(ctx, steps, None)]
     if cfg.random_baseline_steps != 0:  # same budget as the context's own collection unless set
         jobs.append((ctx, steps if cfg.random_baseline_steps < 0 else cfg.random_baseline_steps, "random"))
     t0 = time.perf_counter()
-    collected = data_lib.collect_many(jobs, cfg, root / CACHE_DIR, progress=progress)  # side by side (data.workers)
+    collected = data_lib.collect_many(jobs, cfg, root / CACHE_DIR, progress=progress,  # side by side (data.workers)
+                                      action_repeat=action_repeat)
     wall = time.perf_counter() - t0
     if exorl:
         t1 = time.perf_counter()

@@ -443,21 +443,22 @@ def collect_cached(context: envs.Context, steps: int, cfg: DataConfig, cache_dir
 
 
 def _collect_job(args: tuple) -> Dataset:
-    context, steps, cfg, cache_dir, agent = args
-    return collect_cached(context, steps, cfg, cache_dir, agent, progress=False)
+    context, steps, cfg, cache_dir, agent, action_repeat = args
+    return collect_cached(context, steps, cfg, cache_dir, agent, progress=False, action_repeat=action_repeat)
 
 
 def collect_many(jobs: list[tuple[envs.Context, int, str | None]], cfg: DataConfig,
-                 cache_dir: str | os.PathLike, progress: bool = True) -> list[Dataset]:
-    """`collect_cached` for several (context, steps, agent) jobs, `cfg.workers` processes side by side.
+                 cache_dir: str | os.PathLike, progress: bool = True, action_repeat: int = 1) -> list[Dataset]:
+    """`collect_cached` for several (context, steps, agent) jobs, `cfg.workers` processes side by side
+    (every job deciding every `action_repeat` physics steps).
 
     Each worker runs one collection at a time with one torch thread, so a collection's result does not
     depend on how many run at once (bit-identical to `workers: 1`, `runtime.threads: 1`).
     """
     if cfg.workers <= 1:
-        return [collect_cached(c, s, cfg, cache_dir, a, progress) for c, s, a in jobs]
-    return common.map_processes(_collect_job, [(c, s, cfg, cache_dir, a) for c, s, a in jobs], cfg.workers,
-                                desc="collections", progress=progress)
+        return [collect_cached(c, s, cfg, cache_dir, a, progress, action_repeat) for c, s, a in jobs]
+    return common.map_processes(_collect_job, [(c, s, cfg, cache_dir, a, action_repeat) for c, s, a in jobs],
+                                cfg.workers, desc="collections", progress=progress)
 
 
 def binned_mean(xy: np.ndarray, values: np.ndarray, cell: float) -> np.ndarray:

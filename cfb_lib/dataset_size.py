@@ -71,11 +71,12 @@ def run_point(point: Point, s: Settings) -> dict:
     clf, m = clf_lib.train_classifiers(cfg, train.arrays(), subset.arrays(), progress=False)
     lab = cfb.inference_labels(train, s.labels, point.seed)  # the cfb stage's labels of this seed
     dr = clf.delta_r(lab.observation, lab.action, lab.next_observation).cpu().numpy()  # [K]
-    impossible = cfb.DynamicsOracle(point.context).changed(lab.observation, lab.action, lab.next_observation)
+    impossible = cfb.DynamicsOracle(point.context, action_repeat=s.env.action_repeat).changed(
+        lab.observation, lab.action, lab.next_observation)
     model = fb.load_model(point.model_path)
     ctx, env, evc = point.context, s.env, s.evaluation
     r = ev.evaluate(cfb.task_policy(model, lab, ctx.task, env, clf, s.delta_r_scale, evc.fb_action), ctx, ctx.task,
-                    evc.rollouts, evc.eval_seed, env.reward, env.dense_margin)
+                    evc.rollouts, evc.eval_seed, env.reward, env.dense_margin, env.action_repeat)
     records = [{**rec, "size": size} for rec in ev.return_records("CFB", ctx.name, ctx.task, point.seed, r)]
     check = {"seed": point.seed, "context": ctx.name, "size": size, "heldout_acc_trans": m["heldout_acc_trans"],
              **cfb.delta_r_report(dr, impossible, cfb.starts_inside_obstacle(point.context, lab.observation))}

@@ -340,7 +340,8 @@ def calibration_table(contexts: dict[str, envs.Context], episodes: int = 20, see
     Each controller is rolled out once per (context, task); the returns under every reward are computed
     from the recorded (next state, action) pairs, which is exact because rewards are functions of them.
     `forms` names the rewards as {column: (kind, margin)}; by default the data stage's columns (every
-    kind of CALIBRATION_REWARDS at `margin`).
+    kind of CALIBRATION_REWARDS at `margin`). Always one action per physics step (a calibration of the
+    reward forms, whatever `env.action_repeat` the stages use).
     """
     forms = forms or {kind: (kind, margin) for kind in CALIBRATION_REWARDS}
     rows = []

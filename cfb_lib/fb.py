@@ -52,6 +52,9 @@ DATA_KEYS = ("observation", "action", "next_observation")
 CHECKPOINT_FORMAT = "cfb_lib.fb.checkpoint/1"
 TRAINING_CODE = ("fb",)
 """the modules whose code (with what they import) a training piece records: `common.code_digest`"""
+PIECES_FILE = "pieces.json"
+"""beside the checkpoint: its pieces with their wall times, so a finished run stored without its training
+state (model.pt, curve.csv, pieces.json) still says how it was made"""
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -408,6 +411,35 @@ def write_curve(path, curve: list[dict]) -> Path:
     return atomic_write_text(path, buf.getvalue())
 
 
+def run_pieces(run_dir) -> list[dict]:
+    """The training pieces of a run folder (`train_pieces`, wall times included): from its checkpoint, or
+    from `PIECES_FILE` where a finished run is kept without its training state."""
+    run_dir = Path(run_dir)
+    if (run_dir / "checkpoint.pt").exists():
+        return train_pieces(run_dir / "checkpoint.pt")
+    if (run_dir / PIECES_FILE).exists():
+        return [dict(p) for p in common.read_json(run_dir / PIECES_FILE)]
+    raise FileNotFoundError(f"{run_dir}: neither checkpoint.pt nor {PIECES_FILE}: not an FB run folder")
+
+
+def finished_run(cfg: FBConfig, out_dir) -> FBModel | None:
+    """The model of a finished run kept without its checkpoint (model.pt, curve.csv, pieces.json ending at
+    `cfg.num_steps`), or None where the folder holds no such run. A kept run asked for more updates is an
+    error naming what is missing, never a silent restart from update 0."""
+    out_dir = Path(out_dir)
+    if (out_dir / "checkpoint.pt").exists() or not (out_dir / "model.pt").exists():
+        return None
+    if not (out_dir / PIECES_FILE).exists() or not (out_dir / "curve.csv").exists():
+        return None
+    done = max((p["to"] for p in run_pieces(out_dir)), default=0)
+    if done == cfg.num_steps:
+        return load_model(out_dir / "model.pt")
+    raise FileNotFoundError(
+        f"{out_dir} holds a finished run of {done} updates kept without its training state (checkpoint.pt), so it "
+        f"cannot be trained to num_steps = {cfg.num_steps}: restore checkpoint.pt from the commit that stored it "
+        "(docs/runs.md), or train in a fresh folder")
+
+
 def data_fingerprint(data: dict[str, np.ndarray]) -> str:
     """Fingerprint of the arrays FB trains on (observation, action, next_observation as float32)."""
     return common.data_fingerprint({k: np.asarray(data[k], dtype=np.float32) for k in DATA_KEYS})
@@ -446,6 +478,9 @@ def train(cfg: FBConfig, data: dict[str, np.ndarray], out_dir, *, eval_fn: Calla
     on the fingerprint with `common.run_dir` to get a fresh folder instead).
     """
     out_dir = Path(out_dir)
+    kept = finished_run(cfg, out_dir)
+    if kept is not None:
+        return kept
     device = get_device(cfg.device)
     ds = _dataset(cfg, data, device)
     fingerprint = data_fingerprint(data)
@@ -503,6 +538,7 @@ def train(cfg: FBConfig, data: dict[str, np.ndarray], out_dir, *, eval_fn: Calla
                                     "step": step, "agent": agent.state_dict(), "generator": gen.get_state(),
                                     "curve": curve, "loss_sum": loss_sum.cpu(), "loss_count": loss_count,
                                     "pieces": all_pieces()})
+        common.write_json(out_dir / PIECES_FILE, all_pieces())
 
     # Non-finite losses are tracked on the device (first bad step per loss) and checked at log time.
     bad_step = torch.full((len(LOSS_NAMES),), -1, dtype=torch.long, device=device)

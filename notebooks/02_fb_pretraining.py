@@ -81,7 +81,7 @@ run_dir = fb_lib.stage_run_dir(CFG, TRAIN.arrays())
 t0 = time.perf_counter()
 model = fb_lib.train(CFG, TRAIN.arrays(), run_dir, eval_fn=eval_fn, progress=progress)
 train_seconds = time.perf_counter() - t0
-PIECES = fb_lib.train_pieces(run_dir / "checkpoint.pt")  # how the updates were made: range, code, machine
+PIECES = fb_lib.run_pieces(run_dir)  # how the updates were made: range, code, machine, minutes
 fb_lib.save_model(model, f"data/models/fb/seed{seed}.pt", PIECES)
 curve = pd.read_csv(f"{run_dir}/curve.csv")
 common.atomic_write_text(f"metrics/fb_seed{seed}_curve.csv", curve.to_csv(index=False))
@@ -152,7 +152,8 @@ table.round(1)
 fig, axes = plt.subplots(1, 4, figsize=(10, 2.8))
 for ax, task in zip(axes, envs.TASKS):
     out = ev.rollout(fb_lib.make_policy(model, reward_z[task], EVAL.fb_action), "train", task, 5, EVAL.eval_seed,
-                     ENV.reward, ENV.dense_margin, record=True)
+                     ENV.reward, ENV.dense_margin, record=True,
+                     action_repeat=ENV.action_repeat)
     plots.draw_maze(ax, envs.get_context("train"), task, title=f"{task}\nIQM {ev.iqm(reward_returns[task]):.0f}")
     plots.trajectories(ax, out["obs"][..., :2], color="#8e44ad")
 fig.tight_layout()

@@ -121,7 +121,8 @@ plt.show()
 check = {}
 for ctx in TEST:
     dr = clfs[ctx.name].delta_r(labels.observation, labels.action, labels.next_observation).numpy()
-    bad = cfb.DynamicsOracle(ctx).changed(labels.observation, labels.action, labels.next_observation)
+    bad = cfb.DynamicsOracle(ctx, action_repeat=ENV.action_repeat).changed(labels.observation, labels.action,
+                                                                          labels.next_observation)
     check[ctx.name] = cfb.delta_r_report(dr, bad, cfb.starts_inside_obstacle(ctx, labels.observation))
     summary[ctx.name]["delta_r_check"] = check[ctx.name]
 pd.DataFrame(check).T

@@ -51,7 +51,8 @@ TRAIN = data.load_dataset("data/datasets/train.npz")
 models = {s: fb_lib.load_model(f"data/models/fb/seed{s}.pt") for s in SEEDS}
 clfs = {(c.name, s): clf_lib.load_classifier(f"data/models/clf/seed{s}/{c.name}.pt") for c in TEST for s in SEEDS}
 # diagnostic beyond the paper: Δr from each test context's true dynamics at each penalty (see the last sections)
-oracles = {(c.name, p): cfb_lib.DynamicsOracle(c, p) for c in TEST for p in CFB.oracle_penalties}
+oracles = {(c.name, p): cfb_lib.DynamicsOracle(c, p, action_repeat=ENV.action_repeat)
+           for c in TEST for p in CFB.oracle_penalties}
 TRAJ_PENALTY = max(CFB.oracle_penalties)  # the trajectories show CFB with the true Δr at the largest penalty
 
 
@@ -71,12 +72,13 @@ def policy(seed, task, classifier=None, labels=None):
 records = []
 for s in SEEDS:
     for task in envs.parse_train_tasks(P["train_tasks"]):  # train context: Δr = 0, CFB = FB
-        r = ev.evaluate(policy(s, task), "train", task, EVAL.rollouts, EVAL.eval_seed, ENV.reward, ENV.dense_margin)
+        r = ev.evaluate(policy(s, task), "train", task, EVAL.rollouts, EVAL.eval_seed, ENV.reward, ENV.dense_margin,
+                        ENV.action_repeat)
         records += ev.return_records("FB", "train", task, s, r) + ev.return_records("CFB", "train", task, s, r)
     for ctx in TEST:
         for name, clf in (("FB", None), ("CFB", clfs[(ctx.name, s)])):
             r = ev.evaluate(policy(s, ctx.task, clf), ctx, ctx.task, EVAL.rollouts, EVAL.eval_seed, ENV.reward,
-                            ENV.dense_margin)
+                            ENV.dense_margin, ENV.action_repeat)
             records += ev.return_records(name, ctx.name, ctx.task, s, r)
 returns = pd.DataFrame(records)
 summary = returns.groupby(["context", "task", "method"])["return"].agg(
@@ -94,7 +96,7 @@ for ax, ctx in zip(np.atleast_1d(axes), TEST):
     for name, clf, color in (("FB", None, "#e67e22"), ("CFB", clfs[(ctx.name, s0)], "#8e44ad"),
                              (f"CFB, true Δr ×{TRAJ_PENALTY:g}", oracles[(ctx.name, TRAJ_PENALTY)], "#27ae60")):
         out = ev.rollout(policy(s0, ctx.task, clf), ctx, ctx.task, 5, EVAL.eval_seed, ENV.reward, ENV.dense_margin,
-                         record=True)
+                         record=True, action_repeat=ENV.action_repeat)
         plots.trajectories(ax, out["obs"][..., :2], color, label=f"{name} ({out['returns'].mean():.0f})")
     ax.legend(fontsize=7, loc="lower left")
 fig.tight_layout()
@@ -117,14 +119,14 @@ for std in CFB.ablation_noise:
         cfg = dataclasses.replace(base, noise_std=std, standardize=standardize, num_steps=CFB.ablation_steps)
         clf, m = clf_lib.train_classifiers(cfg, TRAIN.arrays(), ainf.arrays(), progress=False)
         r = ev.evaluate(policy(s0, actx.task, clf), actx, actx.task, EVAL.rollouts, EVAL.eval_seed, ENV.reward,
-                        ENV.dense_margin)
+                        ENV.dense_margin, ENV.action_repeat)
         abl.append({"noise_std": std, "standardize": standardize, "labels": K,
                     "heldout_acc_trans": m["heldout_acc_trans"], "cfb_iqm": ev.iqm(r), "cfb_mean": float(r.mean())})
 for k in CFB.ablation_labels:
     lab = cfb_lib.inference_labels(TRAIN, k, s0)
     for name, clf in (("FB", None), ("CFB", clfs[(actx.name, s0)])):
         r = ev.evaluate(policy(s0, actx.task, clf, lab), actx, actx.task, EVAL.rollouts, EVAL.eval_seed,
-                        ENV.reward, ENV.dense_margin)
+                        ENV.reward, ENV.dense_margin, ENV.action_repeat)
         abl.append({"method": name, "labels": len(lab), "noise_std": base.noise_std, "standardize": base.standardize,
                     "cfb_iqm" if name == "CFB" else "fb_iqm": ev.iqm(r)})
 ablation = pd.DataFrame(abl)
@@ -150,7 +152,7 @@ for s in SEEDS:
         mine = returns[(returns.seed == s) & (returns.context == ctx.name)]
         for pen in CFB.oracle_penalties:
             r = ev.evaluate(policy(s, ctx.task, oracles[(ctx.name, pen)]), ctx, ctx.task, EVAL.rollouts,
-                            EVAL.eval_seed, ENV.reward, ENV.dense_margin)
+                            EVAL.eval_seed, ENV.reward, ENV.dense_margin, ENV.action_repeat)
             oracle_returns += [{**rec, "penalty": pen} for rec in
                                ev.return_records("CFB, true Δr", ctx.name, ctx.task, s, r)]
             oracle_rows.append({"seed": s, "context": ctx.name, "task": ctx.task, "penalty": pen,
@@ -186,7 +188,8 @@ for s in SEEDS:
     for ctx in TEST:
         for scale in CFB.scale_ablation:
             pol = cfb_lib.task_policy(models[s], LABELS[s], ctx.task, ENV, clfs[(ctx.name, s)], scale, EVAL.fb_action)
-            r = ev.evaluate(pol, ctx, ctx.task, EVAL.rollouts, EVAL.eval_seed, ENV.reward, ENV.dense_margin)
+            r = ev.evaluate(pol, ctx, ctx.task, EVAL.rollouts, EVAL.eval_seed, ENV.reward, ENV.dense_margin,
+                            ENV.action_repeat)
             scale_rows += [{**rec, "delta_r_scale": scale} for rec in ev.return_records("CFB", ctx.name, ctx.task, s, r)]
 scale_returns = pd.DataFrame(scale_rows)
 fb_ref = returns[returns.method == "FB"].groupby("context")["return"].agg(ev.iqm)

@@ -85,7 +85,7 @@ for ctx_name, task in RUNS:
     curve = pd.read_csv(curve_file).assign(context=ctx_name, task=task)
     curves.append(curve)
     r = ev.evaluate(td7_lib.make_policy(agent), CONTEXTS[ctx_name], task, EVAL.rollouts, EVAL.eval_seed,
-                    ENV.reward, ENV.dense_margin)
+                    ENV.reward, ENV.dense_margin, ENV.action_repeat)
     records += ev.return_records("TD7", ctx_name, task, seed, r)
 curves = pd.concat(curves, ignore_index=True)
 common.atomic_write_text(f"metrics/td7/seed{seed}_curves.csv", curves.to_csv(index=False))
@@ -111,7 +111,8 @@ fig, axes = plt.subplots(1, len(RUNS), figsize=(2.6 * len(RUNS), 2.8))
 for ax, (ctx_name, task) in zip(np.atleast_1d(axes), RUNS):
     agent = td7_lib.load_agent(MODELS / f"{ctx_name}_{task}.pt")
     out = ev.rollout(td7_lib.make_policy(agent), CONTEXTS[ctx_name], task, 5, EVAL.eval_seed, ENV.reward,
-                     ENV.dense_margin, record=True)
+                     ENV.dense_margin, record=True,
+                     action_repeat=ENV.action_repeat)
     plots.draw_maze(ax, CONTEXTS[ctx_name], task, title=f"{plots.context_title(ctx_name)}\n{task}")
     plots.trajectories(ax, out["obs"][..., :2], "#16a085")
 fig.tight_layout()

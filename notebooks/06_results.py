@@ -42,7 +42,7 @@ for s in SEEDS:
     records += common.read_json(f"metrics/td7/seed{s}.json")["returns"]
 for ctx, task in ROWS:  # the planner is deterministic given the spawn: one set of the evaluation spawns
     r = ev.evaluate(planner.shortest_path(CONTEXTS[ctx], task), CONTEXTS[ctx], task, EVAL.rollouts, EVAL.eval_seed,
-                    ENV.reward, ENV.dense_margin)
+                    ENV.reward, ENV.dense_margin, ENV.action_repeat)
     records += ev.return_records("planner", ctx, task, 0, r)
 returns = pd.DataFrame(records)
 returns = returns[[(c, t) in ROWS for c, t in zip(returns.context, returns.task)]]

@@ -86,7 +86,7 @@ fb_refs = []
 for s in SEEDS:
     for ctx in TEST:
         r = ev.evaluate(cfb_lib.task_policy(models[s], LABELS[s], ctx.task, ENV, action=EVAL.fb_action), ctx, ctx.task,
-                        EVAL.rollouts, EVAL.eval_seed, ENV.reward, ENV.dense_margin)
+                        EVAL.rollouts, EVAL.eval_seed, ENV.reward, ENV.dense_margin, ENV.action_repeat)
         fb_refs += ev.return_records("FB", ctx.name, ctx.task, s, r)
 refs = pd.DataFrame(fb_refs)
 for s in SEEDS:

@@ -244,7 +244,7 @@ def test_cached_collection_is_recollected_after_a_change_to_the_code_it_runs(tmp
     cfg = data.DataConfig(n_envs=2, seed=0, agent="random")
     ctx = envs.get_context("train")
     assert "from_cache" not in data.collect_cached(ctx, 500, cfg, tmp_path, progress=False).timing
-    scratch_lib.edit("td7", "    return x / x.abs()", "    return 2 * x / x.abs()")
+    scratch_lib.edit("td7_nets", "    return x / x.abs()", "    return 2 * x / x.abs()")
     assert data.collect_cached(ctx, 500, cfg, tmp_path, progress=False).timing["from_cache"]
     scratch_lib.edit("envs", "\ndef ", "\ndef _new_helper():\n    return 1\n\n\ndef ")
     again = data.collect_cached(ctx, 500, cfg, tmp_path, progress=False)

@@ -668,3 +668,49 @@ def test_new_levers_at_their_neutral_values_keep_the_stored_runs_folders(tmp_pat
 def test_actor_lever_errors_name_the_setting(kw, msg):
     with pytest.raises(ValueError, match=msg):
         tiny_cfg(**kw)
+
+
+def _fb_screen():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("fb_screen", Path(__file__).resolve().parents[1] / "benchmarks/fb_screen.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_screen_arms_change_only_their_lever_and_the_time_scale_arm_has_its_own_data():
+    from cfb_lib import config
+
+    S = _fb_screen()
+    P = config.load_params(Path(__file__).resolve().parents[1] / "params.yaml")
+    for arm, sets in S.ARMS.items():
+        env, fbs = S.arm_sections(P, sets)
+        changed = [f"env.{k}" for k in env if env[k] != P["env"][k]] + \
+                  [f"fb.{k}" for k in fbs if fbs[k] != P["fb"][k] and k != "arch"] + \
+                  [f"fb.arch.{k}" for k in fbs["arch"] if fbs["arch"][k] != P["fb"]["arch"][k]]
+        assert changed == [s.split("=")[0] for s in sets], arm
+    env, _ = S.arm_sections(P, S.ARMS["action_repeat4"])
+    assert S.dataset_path(env["action_repeat"]).name == "train_ar4.npz"
+    assert S.dataset_path(1) == S.ROOT / "data/datasets/train.npz"
+    with pytest.raises(SystemExit, match="env.KEY=VALUE or fb.KEY=VALUE"):
+        S.arm_sections(P, ["td7.lr=1"])
+    with pytest.raises(ConfigError, match="actor_evry"):
+        S.arm_sections(P, ["fb.actor_evry=2"])
+
+
+def test_a_finished_run_kept_without_its_checkpoint_is_taken_not_retrained(tmp_path):
+    cfg = tiny_cfg(num_steps=10, checkpoint_every=5)
+    run = tmp_path / "run"
+    trained = fb.train(cfg, toy_data(), run, progress=False)
+    pieces = fb.run_pieces(run)
+    assert pieces == fb.train_pieces(run / "checkpoint.pt") and pieces[-1]["to"] == 10 and "seconds" in pieces[-1]
+    (run / "checkpoint.pt").unlink()  # what the store keeps of a finished run: model.pt, curve.csv, pieces.json
+    assert fb.run_pieces(run) == pieces
+    kept = fb.train(cfg, toy_data(), run, progress=False)
+    assert _same(_params(kept), _params(trained)) and not (run / "checkpoint.pt").exists()
+    with pytest.raises(FileNotFoundError, match="without its training state"):
+        fb.train(tiny_cfg(num_steps=20, checkpoint_every=5), toy_data(), run, progress=False)
+    (run / fb.PIECES_FILE).unlink()
+    with pytest.raises(FileNotFoundError, match="not an FB run folder"):
+        fb.run_pieces(run)

@@ -376,8 +376,8 @@ def test_readme_table1_is_the_committed_results_table():
     """The README's Table 1 is copied from `results/table1.md`, never typed: its rows must be that file's rows."""
     table = [line for line in (ROOT / "results" / "table1.md").read_text().splitlines() if line.startswith("|")]
     readme = (ROOT / "README.md").read_text().splitlines()
-    start = next((i for i, line in enumerate(readme) if line.startswith("### Table 1")), None)
-    assert start is not None, "README.md has no '### Table 1' section"
+    start = next((i for i, line in enumerate(readme) if line.lstrip("#").strip() == "Table 1"), None)
+    assert start is not None, "README.md has no 'Table 1' section"
     rows = []
     for line in readme[start + 1:]:
         if line.startswith("|"):
@@ -432,12 +432,22 @@ def test_the_paper_profile_keeps_the_papers_fb_and_td7_settings():
                 assert getattr(cfg, f.name) == getattr(ref, f.name), (type(ref).__name__, f.name)
 
 
-def test_an_action_repeat_the_stages_do_not_follow_is_refused_not_ignored():
+def test_the_collect_stages_follow_the_action_repeat(tmp_path):
+    """env.action_repeat is a parameter of every collect stage and reaches the collection; 3 is refused."""
+    from cfb_lib import collect, data
+
+    stages = yaml.safe_load((ROOT / "dvc.yaml").read_text())["stages"]
+    assert "env.action_repeat" in stages["collect"]["do"]["params"]
     p = params()
-    p["env"]["action_repeat"] = 4
-    assert "env.action_repeat" in check_error(p)
     p["env"]["action_repeat"] = 3
     assert "action_repeat" in check_error(p)  # not a divisor of the episode
+    p["env"]["action_repeat"] = 2
+    p["data"].update(train_steps=1000, agent="random", random_baseline_steps=0, workers=1, n_envs=2,
+                     inference_size=100)
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump(p))
+    collect.run("train", tmp_path / "params.yaml", tmp_path, progress=False)
+    ds = data.load_dataset(tmp_path / "data/datasets/train.npz")
+    assert ds.meta["action_repeat"] == 2 and ds.step.max() == 499
 
 
 def test_fb_action_reaches_the_fb_and_cfb_policies():
