@@ -19,6 +19,7 @@ stages:
       - cfb_lib/evaluation.py
       - cfb_lib/fb.py
       - cfb_lib/fb_model.py
+      - cfb_lib/fb_losses.py
       - cfb_lib/planner.py
       - cfb_lib/rnd.py
       - cfb_lib/td7.py
@@ -120,6 +121,7 @@ stages:
         - cfb_lib/evaluation.py
         - cfb_lib/fb.py
         - cfb_lib/fb_model.py
+        - cfb_lib/fb_losses.py
         - cfb_lib/planner.py
         - cfb_lib/plots.py
         - cfb_lib/rnd.py
@@ -165,6 +167,7 @@ stages:
         - cfb_lib/evaluation.py
         - cfb_lib/fb.py
         - cfb_lib/fb_model.py
+        - cfb_lib/fb_losses.py
         - cfb_lib/planner.py
         - cfb_lib/plots.py
         - cfb_lib/rnd.py
@@ -204,6 +207,7 @@ stages:
       - cfb_lib/evaluation.py
       - cfb_lib/fb.py
       - cfb_lib/fb_model.py
+      - cfb_lib/fb_losses.py
       - cfb_lib/planner.py
       - cfb_lib/plots.py
       - cfb_lib/rnd.py
@@ -304,6 +308,7 @@ stages:
       - cfb_lib/evaluation.py
       - cfb_lib/fb.py
       - cfb_lib/fb_model.py
+      - cfb_lib/fb_losses.py
       - cfb_lib/planner.py
       - cfb_lib/plots.py
       - cfb_lib/rnd.py
