@@ -203,8 +203,8 @@ def report(P: dict, update: int | None, reps: int) -> None:
     for run_dir in sorted(p for p in STUDY.iterdir() if (p / "arm.json").exists()):
         snaps = snapshots(run_dir)
         u = update if update is not None else (max(snaps) if snaps else None)
-        if u not in snaps:
-            print(f"{run_dir.name}: no snapshot at {u}; skipped", flush=True)
+        if u not in snaps or (update is None and u < SCREEN_FB["num_steps"]):
+            print(f"{run_dir.name}: no {'finished run' if update is None else f'snapshot at {u}'}; skipped", flush=True)
             continue
         rec = report_point(P, run_dir, u)
         row = {"run": rec["run"], "arm": rec["arm"], "seed": rec["seed"], "update": u,
@@ -231,7 +231,7 @@ def report(P: dict, update: int | None, reps: int) -> None:
     common.atomic_write_text(RESULTS / "screen.csv", table.to_csv(index=False))
     summ = []
     for (arm, u, a, t), runs in sorted(pooled.items()):
-        lo = ev.iqm_ci(np.asarray(runs), reps=reps, seed=0)
+        lo = ev.iqm_ci(np.concatenate(runs), reps=reps, seed=0)  # the seeds' episodes pooled, as Table 1
         summ.append({"arm": arm, "update": u, "action": a, "task": t, "n_seeds": len(runs),
                      "iqm": round(lo[0], 1), "ci_low": round(lo[1], 1), "ci_high": round(lo[2], 1)})
     common.atomic_write_text(RESULTS / "summary.csv", pd.DataFrame(summ).to_csv(index=False))
@@ -240,8 +240,8 @@ def report(P: dict, update: int | None, reps: int) -> None:
 
 
 def plot_curves() -> None:
-    """figures/fb_screen.{png,pdf}: each arm's learning curve (mean over seeds of the 5-episode evaluations)
-    per train task, the online actor solid, the averaged actor dashed, the critic-greedy action dotted."""
+    """figures/fb_screen.{png,pdf}: each arm's learning curve (mean over seeds of the 5-episode evaluations),
+    one row per way of acting (actor, averaged actor, critic-greedy) and one column per train task."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -252,25 +252,29 @@ def plot_curves() -> None:
         if "actor_reach_top_left" not in c:
             continue
         curves.setdefault(common.read_json(run_dir / "arm.json")["arm"], []).append(c.dropna(subset=["actor_reach_top_left"]))
-    fig, axes = plt.subplots(1, 4, figsize=(16, 4), sharey=True)
+    actions = (("actor", "actor"), ("average", "averaged actor"), ("greedy", "critic-greedy"))
+    fig, axes = plt.subplots(len(actions), 4, figsize=(16, 9.5), sharex=True, sharey=True)
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for i, (arm, cs) in enumerate(sorted(curves.items())):
         c = pd.concat(cs).groupby("step").mean(numeric_only=True).reset_index()
-        for ax, t in zip(axes, envs.TASKS):
-            for a, ls in (("actor", "-"), ("average", "--"), ("greedy", ":")):
+        for row, (a, _) in enumerate(actions):
+            for ax, t in zip(axes[row], envs.TASKS):
                 if f"{a}_{t}" in c:
-                    ax.plot(c["step"] / 1e3, c[f"{a}_{t}"], ls, color=colors[i % len(colors)],
-                            label=f"{arm} (n={len(cs)})" if (a == "actor" and t == envs.TASKS[0]) else None)
-    for ax, t in zip(axes, envs.TASKS):
-        ax.set_title(t.replace("_", " "))
-        ax.set_xlabel("updates (k)")
-        ax.grid(alpha=0.3)
-    axes[0].set_ylabel("return (mean of seeds, 5 episodes)")
-    axes[0].legend(fontsize=8, loc="upper left")
-    fig.suptitle("FB lever screen, train context: actor (solid), averaged actor (dashed), critic-greedy (dotted)")
+                    ax.plot(c["step"] / 1e3, c[f"{a}_{t}"], "-o", ms=3, color=colors[i % len(colors)],
+                            label=f"{arm} (seeds: {len(cs)})")
+    for row, (_, name) in enumerate(actions):
+        axes[row, 0].set_ylabel(f"{name}\nreturn (5 episodes)")
+        for ax, t in zip(axes[row], envs.TASKS):
+            ax.grid(alpha=0.3)
+            if row == 0:
+                ax.set_title(t.replace("_", " "))
+            if row == len(actions) - 1:
+                ax.set_xlabel("updates (k)")
+    axes[0, 0].legend(fontsize=8, loc="upper left")
+    fig.suptitle("FB lever screen, train context (mean over seeds of the learning-curve evaluations)")
     fig.tight_layout()
     for ext in ("png", "pdf"):
-        fig.savefig(ROOT / f"figures/fb_screen.{ext}", dpi=150)
+        fig.savefig(ROOT / f"figures/fb_screen.{ext}", dpi=130)
     plt.close(fig)
 
 
@@ -301,7 +305,8 @@ def main(argv: list[str] | None = None) -> None:
     t.add_argument("--steps", type=int, default=SCREEN_FB["num_steps"])
     t.add_argument("--set", action="append", default=None, metavar="SECTION.KEY=VALUE")
     r = sub.add_parser("report")
-    r.add_argument("--update", type=int, default=None, help="the snapshot of every run (default: each run's last)")
+    r.add_argument("--update", type=int, default=None,
+                   help="the snapshot of every run (default: each finished run's last, at 60k updates or more)")
     r.add_argument("--bootstrap-reps", type=int, default=2000)
     st = sub.add_parser("status")
     for p in (c, t, r, st):
