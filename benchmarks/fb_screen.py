@@ -28,6 +28,7 @@ bytes), so a re-run evaluates only new snapshots.
 from __future__ import annotations
 
 import argparse
+import io
 import re
 import sys
 import time
@@ -143,6 +144,47 @@ def train(P: dict, arm: str, sets: list[str], seed: int, steps: int) -> None:
     fb_lib.train(cfg, ds.arrays(), run_dir, eval_fn=curve_fn(labels, env, evc, cfg.discount), progress=True)
     print(f"{arm} seed {seed}: {steps} updates, {(time.perf_counter() - t0) / 60:.1f} min this call "
           f"({common.machine_info()['cpu']})", flush=True)
+
+
+STAGE_COMMIT = "7613111"
+"""the last commit whose store holds the 300k fb@<s> runs' snapshots before 300k (docs/runs.md)"""
+
+
+def import_stage(P: dict, seed: int, commit: str, update: int) -> None:
+    """The default arm of seed `seed` from the fb@<seed> stage's own run, read from the store of `commit`.
+
+    The stage trains the default profile's FB with the same seed and data; the screen's settings
+    (`SCREEN_FB`) change only when it evaluates, checkpoints and snapshots, and add an averaged actor that never
+    enters training, so the stage's snapshot at `update` is the default arm's (checked on seed 0: the 10k-30k
+    curve of a default run trained here repeats the stage's). The stage kept no averaged actor: the imported
+    arm is measured with the actor and the critic-greedy action only. Its minutes are those the snapshot
+    records, or its share of the stage's first piece, pro rata (recorded as such in pieces.json)."""
+    from cfb_lib import store
+
+    _, _, _, ds, run_dir = run_setup(P, "default", [], seed, update)
+    stage_cfg = config.from_dict(fb_lib.FBConfig, {**P["fb"], "seed": seed}, "fb")
+    dvc_file = f"{fb_lib.stage_run_dir(stage_cfg, ds.arrays()).as_posix()}.dvc"  # the params' own stage run
+    if (run_dir / "arm.json").exists():
+        raise SystemExit(f"{run_dir.relative_to(ROOT)} exists: remove it to import the stage run again")
+    model = store.from_history(commit, dvc_file, f"model_{update}.pt", ROOT)
+    stage_curve = pd.read_csv(io.BytesIO(store.from_history(commit, dvc_file, "curve.csv", ROOT)))
+    run_dir.mkdir(parents=True, exist_ok=True)
+    common.atomic_write_bytes(run_dir / f"model_{update}.pt", model)
+    curve = stage_curve[stage_curve["step"] <= update].rename(
+        columns=lambda c: f"actor_{c.removeprefix('return_')}" if c.startswith("return_") else c)
+    common.atomic_write_text(run_dir / "curve.csv", curve.to_csv(index=False))
+    pieces = fb_lib.train_pieces(run_dir / f"model_{update}.pt")  # the snapshot's record of how it was made
+    if max((p["to"] for p in pieces), default=0) != update or any("seconds" not in p for p in pieces):
+        # its piece was still running (no wall time yet): its share of the piece, pro rata
+        whole = fb_lib.run_pieces(ROOT / dvc_file.removesuffix(".dvc"))[0]  # the stage run as restored
+        pieces = [{**whole, "to": update, "seconds": round(whole["seconds"] * update / whole["to"], 1),
+                   "prorated_from": {"to": whole["to"], "seconds": whole["seconds"]}}]
+    common.write_json(run_dir / fb_lib.PIECES_FILE, pieces)
+    common.write_json(run_dir / "arm.json", {"arm": "default", "sets": [], "seed": seed, "screen": SCREEN_FB,
+                                             "source": {"stage": f"fb@{seed}", "commit": commit, "run": dvc_file,
+                                                        "update": update}})
+    print(f"default seed {seed}: fb@{seed}'s model_{update}.pt from the store of {commit} -> "
+          f"{run_dir.relative_to(ROOT)}", flush=True)
 
 
 def snapshots(run_dir: Path) -> dict[int, Path]:
@@ -309,7 +351,11 @@ def main(argv: list[str] | None = None) -> None:
                    help="the snapshot of every run (default: each finished run's last, at 60k updates or more)")
     r.add_argument("--bootstrap-reps", type=int, default=2000)
     st = sub.add_parser("status")
-    for p in (c, t, r, st):
+    im = sub.add_parser("import-stage", help="the default arm from the fb@<seed> stage's own run in git history")
+    im.add_argument("--seed", type=int, required=True)
+    im.add_argument("--commit", default=STAGE_COMMIT)
+    im.add_argument("--update", type=int, default=SCREEN_FB["num_steps"])
+    for p in (c, t, r, st, im):
         p.add_argument("--params", default=str(ROOT / "params.yaml"))
     a = ap.parse_args(argv)
     P = config.load_params(a.params)
@@ -320,6 +366,8 @@ def main(argv: list[str] | None = None) -> None:
         if a.set is None and a.arm not in ARMS:
             raise SystemExit(f"unknown arm {a.arm!r} (arms: {', '.join(ARMS)}; or give --set)")
         train(P, a.arm, a.set if a.set is not None else ARMS[a.arm], a.seed, a.steps)
+    elif a.cmd == "import-stage":
+        import_stage(P, a.seed, a.commit, a.update)
     elif a.cmd == "status":
         print(status().to_string(index=False))
     else:

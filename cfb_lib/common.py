@@ -216,6 +216,11 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
     return _atomic(path, w)
 
 
+def atomic_write_bytes(path: str | os.PathLike, blob: bytes) -> Path:
+    """Write bytes to `path` atomically."""
+    return _atomic(path, lambda tmp: Path(tmp).write_bytes(blob))
+
+
 def atomic_copy(src: str | os.PathLike, dst: str | os.PathLike) -> Path:
     """Copy the file `src` to `dst` atomically, byte for byte (so DVC stores the two as one object)."""
     return _atomic(dst, lambda tmp: shutil.copyfile(src, tmp))

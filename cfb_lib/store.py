@@ -356,6 +356,30 @@ def store_size(root: str | Path = ".") -> int:
     return sum(p.stat().st_size for p in base.rglob("*") if p.is_file()) if base.exists() else 0
 
 
+def _git_bytes(commit: str, path: str, root: Path) -> bytes:
+    r = subprocess.run(["git", "show", f"{commit}:{path}"], cwd=root, capture_output=True)
+    if r.returncode:
+        raise FileNotFoundError(f"{path} is not in commit {commit}: {r.stderr.decode().strip()}")
+    return r.stdout
+
+
+def from_history(commit: str, dvc_file: str, relpath: str, root: str | Path = ".") -> bytes:
+    """The bytes of file `relpath` of the folder output that `dvc_file` tracked at `commit`, read from that
+    commit's store (git history keeps objects that later pushes pruned), md5-checked against the listing."""
+    root = Path(root)
+    outs = yaml.safe_load(_git_bytes(commit, dvc_file, root))["outs"]
+    if len(outs) != 1 or not str(outs[0].get("md5", "")).endswith(".dir"):
+        raise ValueError(f"{dvc_file} at {commit} does not track one folder")
+    listing = json.loads(_git_bytes(commit, object_path(outs[0]["md5"], ".").as_posix(), root))
+    md5 = {e["relpath"]: e["md5"] for e in listing}.get(relpath)
+    if md5 is None:
+        raise FileNotFoundError(f"{dvc_file} at {commit} holds no {relpath!r} (it holds {sorted(e['relpath'] for e in listing)})")
+    blob = _git_bytes(commit, object_path(md5, ".").as_posix(), root)
+    if hashlib.md5(blob).hexdigest() != md5:
+        raise ValueError(f"{relpath} of {dvc_file} at {commit}: the stored object is corrupt (md5 mismatch)")
+    return blob
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(prog="python -m cfb_lib.store", description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="cmd", required=True)

@@ -309,3 +309,36 @@ def test_the_store_remote_verifies_what_it_pulls():
     r = subprocess.run([sys.executable, "-m", "dvc", "config", "remote.store.verify"], cwd=ROOT,
                        capture_output=True, text=True, check=True)
     assert r.stdout.strip() == "true"
+
+
+def test_from_history_reads_a_pruned_file_from_an_old_commit_and_checks_it(tmp_path):
+    """A folder output's file comes back from the store of the commit that held it, after the store
+    dropped it; a file the folder never held, or an object whose bytes changed, is an error naming it."""
+    repo = tmp_path / "repo"
+    repo.mkdir()
+    _git("init", "-q", cwd=repo)
+    blob = b"snapshot bytes"
+    md5 = hashlib.md5(blob).hexdigest()
+    listing = json.dumps([{"md5": md5, "relpath": "model_60000.pt"}]).encode()
+    dir_md5 = hashlib.md5(listing).hexdigest() + ".dir"
+    for name, content in ((md5, blob), (dir_md5, listing)):
+        obj = store.object_path(name, repo)
+        obj.parent.mkdir(parents=True, exist_ok=True)
+        obj.write_bytes(content)
+    (repo / "run.dvc").write_text(yaml.safe_dump({"outs": [{"md5": dir_md5, "path": "run"}]}))
+    _git("add", "-A", cwd=repo)
+    _git("commit", "-qm", "held", cwd=repo)
+    old = subprocess.run(["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True).stdout.strip()
+    store.object_path(md5, repo).unlink()  # a later push pruned it
+    _git("add", "-A", cwd=repo)
+    _git("commit", "-qm", "pruned", cwd=repo)
+    assert store.from_history(old, "run.dvc", "model_60000.pt", repo) == blob
+    with pytest.raises(FileNotFoundError, match="model_30000.pt"):
+        store.from_history(old, "run.dvc", "model_30000.pt", repo)
+    with pytest.raises(FileNotFoundError, match="not in commit"):
+        store.from_history("HEAD", "run.dvc", "model_60000.pt", repo)  # the object is gone from HEAD's store
+    store.object_path(md5, repo).write_bytes(b"snapshot bytez")
+    _git("add", "-A", cwd=repo)
+    _git("commit", "-qm", "corrupt", cwd=repo)
+    with pytest.raises(ValueError, match="corrupt"):
+        store.from_history("HEAD", "run.dvc", "model_60000.pt", repo)
