@@ -277,8 +277,31 @@ def report(P: dict, update: int | None, reps: int) -> None:
         summ.append({"arm": arm, "update": u, "action": a, "task": t, "n_seeds": len(runs),
                      "iqm": round(lo[0], 1), "ci_low": round(lo[1], 1), "ci_high": round(lo[2], 1)})
     common.atomic_write_text(RESULTS / "summary.csv", pd.DataFrame(summ).to_csv(index=False))
+    rank = ranking(pd.DataFrame(summ), table)
+    common.atomic_write_text(RESULTS / "ranking.md", rank.to_markdown(index=False) + "\n")
     plot_curves()
     print(table.to_string(index=False))
+    print(rank.to_string(index=False))
+
+
+def ranking(summary: pd.DataFrame, table: pd.DataFrame) -> pd.DataFrame:
+    """One row per arm and way of acting, best first: the mean over the four train tasks of the pooled IQM
+    (then the arm's mean ascent share, then the `top_left` ceiling's margin over FB for that action), with
+    each task's IQM [95 % CI]. The issue's order of criteria: train tasks, ascent share, ceiling."""
+    rows = []
+    for (arm, u, a), g in summary[summary["task"].isin(envs.TASKS)].groupby(["arm", "update", "action"]):
+        g = g.set_index("task").loc[list(envs.TASKS)]
+        runs = table[(table["arm"] == arm) & (table["update"] == u)]
+        c = summary[(summary["arm"] == arm) & (summary["update"] == u) & (summary["action"] == f"ceiling_{a}")]
+        margin = (c.loc[c["task"] == "best", "iqm"].item() - c.loc[c["task"] == "FB", "iqm"].item()) if len(c) else np.nan
+        rows.append({"arm": arm, "action": a, "update": u, "seeds": int(g["n_seeds"].max()),
+                     "mean of 4": round(float(g["iqm"].mean()), 1),
+                     **{t.removeprefix("reach_").replace("_", " "): f"{r.iqm:.0f} [{r.ci_low:.0f}, {r.ci_high:.0f}]"
+                        for t, r in g.iterrows()},
+                     "ascent": round(float(runs["ascent_mean"].mean()), 3), "rho": round(float(runs["corr_mean"].mean()), 3),
+                     "ceiling margin": round(float(margin), 1),
+                     "minutes per run": round(float(runs["train_minutes"].mean()), 1)})
+    return pd.DataFrame(rows).sort_values(["mean of 4", "ascent", "ceiling margin"], ascending=False)
 
 
 def plot_curves() -> None:
