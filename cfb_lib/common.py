@@ -16,7 +16,7 @@ import platform
 import shutil
 import tempfile
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 import torch
@@ -214,6 +214,22 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
             fh.write(text)
 
     return _atomic(path, w)
+
+
+def write_curve(path: str | os.PathLike, curve: list[dict], leading: Sequence[str]) -> Path:
+    """A learning curve as CSV, atomically: `leading` columns (step, losses) first, then the other keys in
+    first-seen order; missing cells empty, floats as repr (exact round trip)."""
+    import csv
+    import io
+
+    cols = list(leading)
+    for row in curve:
+        cols += [k for k in row if k not in cols]
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=cols, restval="", lineterminator="\n")
+    writer.writeheader()
+    writer.writerows({k: (repr(v) if isinstance(v, float) else v) for k, v in row.items()} for row in curve)
+    return atomic_write_text(path, buf.getvalue())
 
 
 def atomic_write_bytes(path: str | os.PathLike, blob: bytes) -> Path:

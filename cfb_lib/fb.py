@@ -25,8 +25,6 @@ from __future__ import annotations
 
 import contextlib
 import copy
-import csv
-import io
 import math
 import time
 import warnings
@@ -40,7 +38,7 @@ from torch import Tensor, nn
 from tqdm.auto import tqdm
 
 from cfb_lib import common
-from cfb_lib.common import (EXTENDABLE_KEYS, atomic_write_text, check_not_longer, get_device, load_checkpoint,
+from cfb_lib.common import (EXTENDABLE_KEYS, check_not_longer, get_device, load_checkpoint,
                             save_checkpoint)
 from cfb_lib.config import from_dict, to_dict
 from cfb_lib.fb_losses import (actor_loss, fb_measure_loss, ortho_loss, sample_sphere,  # noqa: F401
@@ -347,14 +345,7 @@ def _config_diff(saved: dict, cfg: FBConfig) -> list[str]:
 
 def write_curve(path, curve: list[dict]) -> Path:
     """Learning curve as CSV (step, losses, then eval columns in first-seen order), atomically."""
-    cols = ["step", *LOSS_NAMES]
-    for row in curve:
-        cols += [k for k in row if k not in cols]
-    buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=cols, restval="", lineterminator="\n")
-    writer.writeheader()
-    writer.writerows(curve)
-    return atomic_write_text(path, buf.getvalue())
+    return common.write_curve(path, curve, ["step", *LOSS_NAMES])
 
 
 def run_pieces(run_dir) -> list[dict]:

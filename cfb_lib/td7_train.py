@@ -5,9 +5,7 @@ from `checkpoint.pt`) and `finished_oracle`, the stored-oracle reuse.
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import io
 import warnings
 from pathlib import Path
 from typing import Any, Callable
@@ -18,7 +16,7 @@ from torch import Tensor
 from tqdm.auto import tqdm
 
 from cfb_lib import common
-from cfb_lib.common import (EXTENDABLE_KEYS, atomic_write_text, check_not_longer, get_device, load_checkpoint,
+from cfb_lib.common import (EXTENDABLE_KEYS, check_not_longer, get_device, load_checkpoint,
                             save_checkpoint)
 from cfb_lib.config import from_dict, to_dict
 from cfb_lib.td7_agent import _NETS, TD7Agent, TD7Config
@@ -160,15 +158,7 @@ def stage_run_dir(cfg: "TD7Config", context: str, task: str, arrays: dict[str, n
 
 
 def _write_curve(path: Path, curve: list[dict[str, Any]]) -> None:
-    cols = ["step", *LOSS_NAMES]
-    for row in curve:
-        cols += [k for k in row if k not in cols]
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=cols, lineterminator="\n", restval="")
-    w.writeheader()
-    for row in curve:
-        w.writerow({k: (repr(v) if isinstance(v, float) else v) for k, v in row.items()})
-    atomic_write_text(path, buf.getvalue())
+    common.write_curve(path, curve, ["step", *LOSS_NAMES])
 
 
 def _config_diff(saved: dict[str, Any], now: dict[str, Any]) -> list[str]:
