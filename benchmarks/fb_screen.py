@@ -6,6 +6,7 @@
     python benchmarks/fb_screen.py train my_pair --seed 0 --set fb.actor_every=2 --set env.action_repeat=4
     python benchmarks/fb_screen.py report                              # table + figure of every finished run
     python benchmarks/fb_screen.py status                              # where each run stands (updates, minutes)
+    python benchmarks/fb_screen.py import-stage --seed 0              # the default arm from fb@0's run in git history
 
 An *arm* is the default profile's `env` and `fb` sections with some settings changed (`ARMS`, or any name
 with `--set section.key=value`, dotted keys reach `fb.arch`). Every arm also keeps a Polyak-averaged actor
