@@ -20,10 +20,12 @@ with 5-episode evaluations of the three actions every 10k, snapshots every 30k);
 settings. The store keeps a run's curve, settings, pieces and last snapshot; its checkpoint only while the
 run is unfinished or among the candidates to continue (`.dvcignore` lists the dropped ones). `report` evaluates the last snapshot of each run (or `--update`): the four train tasks with
 `evaluation.rollouts` episodes per action, the value maps' ascent share and Spearman ρ, and the true-Δr
-ceiling in `top_left` (penalties 0.1 / 0.3 / 1 / 10) against FB there. It writes `results/fb_screen/
-screen.csv` (one row per run), `summary.csv` (IQM over seeds' pooled episodes with 95 % CIs per arm) and
-`figures/fb_screen.{png,pdf}` (curves per arm and task). Each report point is cached (keyed on the model's
-bytes), so a re-run evaluates only new snapshots.
+ceiling in `top_left` (penalties 0.1 / 0.3 / 1 / 10) against FB there. Each such point (every episode's
+return) is kept in `results/fb_screen/points/` and each run's curve in `results/fb_screen/curves/`, both
+committed, so the table and figure need no model files and a re-run evaluates only new snapshots. It writes
+`screen.csv` (one row per run), `summary.csv` (IQM over seeds' pooled episodes with 95 % CIs per arm),
+`ranking.md` and `figures/fb_screen.{png,pdf}` (curves per arm and task; the default arm, imported from the
+fb@<s> stage runs, has no averaged-actor or critic-greedy curve).
 """
 
 from __future__ import annotations
@@ -46,7 +48,10 @@ from cfb_lib import fb as fb_lib  # noqa: E402
 
 STUDY = ROOT / "data/study/fb_screen"
 RESULTS = ROOT / "results/fb_screen"
-CACHE = ROOT / "data/cache/fb_screen"
+POINTS = RESULTS / "points"
+"""one JSON per run and snapshot with every episode's return (committed: the table needs no model files)"""
+CURVES = RESULTS / "curves"
+"""each run's learning curve and settings (copied by `report`; the figure is drawn from them)"""
 ARMS: dict[str, list[str]] = {
     "default": [],
     "action_repeat4": ["env.action_repeat=4"],
@@ -203,22 +208,29 @@ def minutes(run_dir: Path, update: int) -> float:
     return round(float(np.sum(secs)) / 60, 1) if secs else float("nan")
 
 
-def report_point(P: dict, run_dir: Path, update: int) -> dict:
-    """The ranking measures of one run's snapshot (cached on the model's bytes)."""
+def report_point(P: dict, run_dir: Path, update: int, refresh: bool = False) -> dict:
+    """The ranking measures of one run's snapshot, kept in `POINTS` and keyed on the model's bytes and the
+    evaluation settings. A point computed under other code is kept with a warning (as the stages keep a
+    stored TD7 oracle): a refactor must not cost the screen's evaluations; `refresh` recomputes it."""
     arm = common.read_json(run_dir / "arm.json")
     model_path = snapshots(run_dir)[update]
     env, evc, cfg, ds, _ = run_setup(P, arm["arm"], arm["sets"], arm["seed"], update)
-    key = {"model": common.file_digest(model_path), "env": str(env), "eval": str(evc), "penalties": PENALTIES,
-           "code": common.code_digest(["cfb", "fb", "evaluation"])}
-    path = CACHE / f"{run_dir.name}_{update}_{common.config_hash(key)}.json"
-    if path.exists():
-        return common.read_json(path)
+    key = {"model": common.file_digest(model_path), "env": str(env), "eval": str(evc), "penalties": PENALTIES}
+    code = common.code_digest(["cfb", "fb", "evaluation"])
+    path = POINTS / f"{run_dir.name}_{update}.json"
+    if path.exists() and not refresh:
+        old = common.read_json(path)
+        if old.get("key") == key:
+            if old.get("code") != code:
+                print(f"{path.relative_to(ROOT)}: computed under other evaluation code ({old.get('code')}, now "
+                      f"{code}); kept (--refresh recomputes)", flush=True)
+            return old
     t0 = time.perf_counter()
     model = fb_lib.load_model(model_path)
     labels = cfb.inference_labels(ds, cfg.inference_labels, arm["seed"])
     zs = {t: cfb.task_z(model, labels, t, env) for t in envs.TASKS}
     rec = {"run": run_dir.name, "arm": arm["arm"], "sets": arm["sets"], "seed": arm["seed"], "update": update,
-           "returns": {a: {t: r.tolist() for t, r in rets.items()}
+           "key": key, "code": code, "returns": {a: {t: r.tolist() for t, r in rets.items()}
                        for a, rets in task_returns(model, zs, env, evc.rollouts, evc.eval_seed).items()}}
     for t in envs.TASKS:
         value_fn = lambda o, t=t: model.value(o, zs[t]).cpu().numpy()  # noqa: E731
@@ -241,15 +253,28 @@ def report_point(P: dict, run_dir: Path, update: int) -> dict:
     return rec
 
 
-def report(P: dict, update: int | None, reps: int) -> None:
-    rows, pooled = [], {}
+def report(P: dict, update: int | None, reps: int, refresh: bool = False) -> None:
+    """Evaluate each run's last snapshot (or `update`) where its point is missing, then tabulate every point
+    in `POINTS`: runs whose model files are not kept still count through their committed points."""
     for run_dir in sorted(p for p in STUDY.iterdir() if (p / "arm.json").exists()):
         snaps = snapshots(run_dir)
         u = update if update is not None else (max(snaps) if snaps else None)
         if u not in snaps or (update is None and u < SCREEN_FB["num_steps"]):
             print(f"{run_dir.name}: no {'finished run' if update is None else f'snapshot at {u}'}; skipped", flush=True)
             continue
-        rec = report_point(P, run_dir, u)
+        report_point(P, run_dir, u, refresh)
+    for run_dir in sorted(p for p in STUDY.iterdir() if (p / "curve.csv").exists() and (p / "arm.json").exists()):
+        common.atomic_copy(run_dir / "curve.csv", CURVES / f"{run_dir.name}.csv")  # committed, as the points
+        common.atomic_copy(run_dir / "arm.json", CURVES / f"{run_dir.name}.json")
+    points = {}
+    for f in sorted(POINTS.glob("*.json")):
+        rec = common.read_json(f)
+        if (update is None and rec["update"] >= SCREEN_FB["num_steps"]
+                and rec["update"] > points.get(rec["run"], {}).get("update", -1)) or rec["update"] == update:
+            points[rec["run"]] = rec
+    rows, pooled = [], {}
+    for rec in points.values():
+        u = rec["update"]
         row = {"run": rec["run"], "arm": rec["arm"], "seed": rec["seed"], "update": u,
                "train_minutes": rec["train_minutes"], "machine": rec["machine"]}
         for a, rets in rec["returns"].items():
@@ -313,20 +338,23 @@ def plot_curves() -> None:
     import matplotlib.pyplot as plt
 
     curves = {}
-    for run_dir in sorted(p for p in STUDY.iterdir() if (p / "curve.csv").exists() and (p / "arm.json").exists()):
-        c = pd.read_csv(run_dir / "curve.csv")
+    for path in sorted(CURVES.glob("*.csv")):
+        c = pd.read_csv(path)
         if "actor_reach_top_left" not in c:
             continue
-        curves.setdefault(common.read_json(run_dir / "arm.json")["arm"], []).append(c.dropna(subset=["actor_reach_top_left"]))
+        curves.setdefault(common.read_json(path.with_suffix(".json"))["arm"], []).append(
+            c.dropna(subset=["actor_reach_top_left"]))
     actions = (("actor", "actor"), ("average", "averaged actor"), ("greedy", "critic-greedy"))
     fig, axes = plt.subplots(len(actions), 4, figsize=(16, 9.5), sharex=True, sharey=True)
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for i, (arm, cs) in enumerate(sorted(curves.items())):
-        c = pd.concat(cs).groupby("step").mean(numeric_only=True).reset_index()
+        g = pd.concat(cs).groupby("step")
+        c = g.mean(numeric_only=True)[g.size() == len(cs)].reset_index()  # steps every seed has reached
         for row, (a, _) in enumerate(actions):
             for ax, t in zip(axes[row], envs.TASKS):
                 if f"{a}_{t}" in c:
-                    ax.plot(c["step"] / 1e3, c[f"{a}_{t}"], "-o", ms=3, color=colors[i % len(colors)],
+                    ax.plot(c["step"] / 1e3, c[f"{a}_{t}"], "-o", ms=3, lw=2.2 if arm == "default" else 1.4,
+                            color="black" if arm == "default" else colors[i % len(colors)],
                             label=f"{arm} (seeds: {len(cs)})")
     for row, (_, name) in enumerate(actions):
         axes[row, 0].set_ylabel(f"{name}\nreturn (5 episodes)")
@@ -336,9 +364,10 @@ def plot_curves() -> None:
                 ax.set_title(t.replace("_", " "))
             if row == len(actions) - 1:
                 ax.set_xlabel("updates (k)")
-    axes[0, 0].legend(fontsize=8, loc="upper left")
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 6), fontsize=9, frameon=False)
     fig.suptitle("FB lever screen, train context (mean over seeds of the learning-curve evaluations)")
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.04, 1, 1))
     for ext in ("png", "pdf"):
         fig.savefig(ROOT / f"figures/fb_screen.{ext}", dpi=130)
     plt.close(fig)
@@ -374,6 +403,7 @@ def main(argv: list[str] | None = None) -> None:
     r.add_argument("--update", type=int, default=None,
                    help="the snapshot of every run (default: each finished run's last, at 60k updates or more)")
     r.add_argument("--bootstrap-reps", type=int, default=2000)
+    r.add_argument("--refresh", action="store_true", help="recompute points made under other evaluation code")
     st = sub.add_parser("status")
     im = sub.add_parser("import-stage", help="the default arm from the fb@<seed> stage's own run in git history")
     im.add_argument("--seed", type=int, required=True)
@@ -395,7 +425,7 @@ def main(argv: list[str] | None = None) -> None:
     elif a.cmd == "status":
         print(status().to_string(index=False))
     else:
-        report(P, a.update, a.bootstrap_reps)
+        report(P, a.update, a.bootstrap_reps, a.refresh)
 
 
 if __name__ == "__main__":
