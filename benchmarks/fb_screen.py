@@ -4,7 +4,8 @@
     python benchmarks/fb_screen.py train default --seed 0             # one arm, one seed, to --steps (60k)
     python benchmarks/fb_screen.py train lr_actor --seed 1 --steps 150000   # continue an arm further
     python benchmarks/fb_screen.py train my_pair --seed 0 --set fb.actor_every=2 --set env.action_repeat=4
-    python benchmarks/fb_screen.py report                              # table + figure of every finished run
+    python benchmarks/fb_screen.py report                              # table + figure at 60k updates
+    python benchmarks/fb_screen.py report --update 150000              # the continued runs' table (_150k files)
     python benchmarks/fb_screen.py status                              # where each run stands (updates, minutes)
     python benchmarks/fb_screen.py import-stage --seed 0              # the default arm from fb@0's run in git history
 
@@ -18,7 +19,8 @@ k physics steps (`collect`), and is evaluated with the same k.
 Runs live in `data/study/fb_screen/<arm>_seed<s>/` (resumable checkpoint every 5k updates, learning curve
 with 5-episode evaluations of the three actions every 10k, snapshots every 30k); `arm.json` records the
 settings. The store keeps a run's curve, settings, pieces and last snapshot; its checkpoint only while the
-run is unfinished or among the candidates to continue (`.dvcignore` lists the dropped ones). `report` evaluates the last snapshot of each run (or `--update`): the four train tasks with
+run is unfinished or among the candidates to continue (`.dvcignore` lists the dropped ones). `report`
+evaluates each run's snapshot at 60k updates (or `--update`): the four train tasks with
 `evaluation.rollouts` episodes per action, the value maps' ascent share and Spearman ρ, and the true-Δr
 ceiling in `top_left` (penalties 0.1 / 0.3 / 1 / 10) against FB there. Each such point (every episode's
 return) is kept in `results/fb_screen/points/` and each run's curve in `results/fb_screen/curves/`, both
@@ -60,8 +62,11 @@ ARMS: dict[str, list[str]] = {
     "actor_steps2": ["fb.actor_steps=2"],
     "discount995": ["fb.discount=0.995"],
     "z_dim50": ["fb.arch.z_dim=50"],
+    "ar4_lr_actor": ["env.action_repeat=4", "fb.lr_actor=1.0e-4"],
+    "ar4_actor_every2": ["env.action_repeat=4", "fb.actor_every=2"],
 }
-"""the levers of the screen, each alone (pairs are named on the command line with --set)"""
+"""the levers of the screen, each alone, and the pairs the first results suggest (k = 4 gains the far targets
+and loses the near one: with the actor levers); other pairs are named on the command line with --set"""
 SCREEN_FB = {"num_steps": 60_000, "eval_every": 10_000, "checkpoint_every": 5_000, "snapshot_every": 30_000,
              "actor_ema": 0.001, "device": "cpu"}
 """what every screening run shares: 60k updates, evaluations every 10k, an averaged actor (~1k-update window)"""
@@ -253,25 +258,21 @@ def report_point(P: dict, run_dir: Path, update: int, refresh: bool = False) -> 
     return rec
 
 
-def report(P: dict, update: int | None, reps: int, refresh: bool = False) -> None:
-    """Evaluate each run's last snapshot (or `update`) where its point is missing, then tabulate every point
-    in `POINTS`: runs whose model files are not kept still count through their committed points."""
+def report(P: dict, update: int, reps: int, refresh: bool = False) -> None:
+    """Evaluate each run's snapshot at `update` where its point is missing, then tabulate every point at
+    `update` in `POINTS`: runs whose model files are not kept still count through their committed points.
+    The screen's own update (60k) writes screen.csv, summary.csv, ranking.md; another (the 150k continuation)
+    writes them with the suffix `_<update/1000>k`."""
     for run_dir in sorted(p for p in STUDY.iterdir() if (p / "arm.json").exists()):
-        snaps = snapshots(run_dir)
-        u = update if update is not None else (max(snaps) if snaps else None)
-        if u not in snaps or (update is None and u < SCREEN_FB["num_steps"]):
-            print(f"{run_dir.name}: no {'finished run' if update is None else f'snapshot at {u}'}; skipped", flush=True)
+        if update not in snapshots(run_dir):
+            print(f"{run_dir.name}: no snapshot at {update}; skipped", flush=True)
             continue
-        report_point(P, run_dir, u, refresh)
-    for run_dir in sorted(p for p in STUDY.iterdir() if (p / "curve.csv").exists() and (p / "arm.json").exists()):
+        report_point(P, run_dir, update, refresh)
+    for run_dir in sorted(p for p in STUDY.iterdir() if (p / "curve.csv").exists() and (p / "arm.json").exists()
+                          and max(snapshots(run_dir), default=0) >= update):  # a run still short of it keeps its copy
         common.atomic_copy(run_dir / "curve.csv", CURVES / f"{run_dir.name}.csv")  # committed, as the points
         common.atomic_copy(run_dir / "arm.json", CURVES / f"{run_dir.name}.json")
-    points = {}
-    for f in sorted(POINTS.glob("*.json")):
-        rec = common.read_json(f)
-        if (update is None and rec["update"] >= SCREEN_FB["num_steps"]
-                and rec["update"] > points.get(rec["run"], {}).get("update", -1)) or rec["update"] == update:
-            points[rec["run"]] = rec
+    points = {rec["run"]: rec for rec in map(common.read_json, sorted(POINTS.glob("*.json"))) if rec["update"] == update}
     rows, pooled = [], {}
     for rec in points.values():
         u = rec["update"]
@@ -293,18 +294,20 @@ def report(P: dict, update: int | None, reps: int, refresh: bool = False) -> Non
         rows.append(row)
         print(row, flush=True)
     if not rows:
-        raise SystemExit(f"no finished screening run under {STUDY.relative_to(ROOT)}")
+        raise SystemExit(f"no screening run has a point at {update} updates (under {STUDY.relative_to(ROOT)} "
+                         f"or {POINTS.relative_to(ROOT)})")
     table = pd.DataFrame(rows)
     RESULTS.mkdir(parents=True, exist_ok=True)
-    common.atomic_write_text(RESULTS / "screen.csv", table.to_csv(index=False))
+    sfx = "" if update == SCREEN_FB["num_steps"] else f"_{update // 1000}k"
+    common.atomic_write_text(RESULTS / f"screen{sfx}.csv", table.to_csv(index=False))
     summ = []
     for (arm, u, a, t), runs in sorted(pooled.items()):
         lo = ev.iqm_ci(np.concatenate(runs), reps=reps, seed=0)  # the seeds' episodes pooled, as Table 1
         summ.append({"arm": arm, "update": u, "action": a, "task": t, "n_seeds": len(runs),
                      "iqm": round(lo[0], 1), "ci_low": round(lo[1], 1), "ci_high": round(lo[2], 1)})
-    common.atomic_write_text(RESULTS / "summary.csv", pd.DataFrame(summ).to_csv(index=False))
+    common.atomic_write_text(RESULTS / f"summary{sfx}.csv", pd.DataFrame(summ).to_csv(index=False))
     rank = ranking(pd.DataFrame(summ), table)
-    common.atomic_write_text(RESULTS / "ranking.md", rank.to_markdown(index=False) + "\n")
+    common.atomic_write_text(RESULTS / f"ranking{sfx}.md", rank.to_markdown(index=False) + "\n")
     plot_curves()
     print(table.to_string(index=False))
     print(rank.to_string(index=False))
@@ -326,7 +329,8 @@ def ranking(summary: pd.DataFrame, table: pd.DataFrame) -> pd.DataFrame:
                         for t, r in g.iterrows()},
                      "ascent": round(float(runs["ascent_mean"].mean()), 3), "rho": round(float(runs["corr_mean"].mean()), 3),
                      "ceiling margin": round(float(margin), 1),
-                     "minutes per run": round(float(runs["train_minutes"].mean()), 1)})
+                     "minutes per run": round(float(runs["train_minutes"].mean()), 1),
+                     "machine": ", ".join(sorted(set(runs["machine"])))})
     return pd.DataFrame(rows).sort_values(["mean of 4", "ascent", "ceiling margin"], ascending=False)
 
 
@@ -400,8 +404,8 @@ def main(argv: list[str] | None = None) -> None:
     t.add_argument("--steps", type=int, default=SCREEN_FB["num_steps"])
     t.add_argument("--set", action="append", default=None, metavar="SECTION.KEY=VALUE")
     r = sub.add_parser("report")
-    r.add_argument("--update", type=int, default=None,
-                   help="the snapshot of every run (default: each finished run's last, at 60k updates or more)")
+    r.add_argument("--update", type=int, default=SCREEN_FB["num_steps"],
+                   help="the snapshot of every run (default: the screen's 60k; 150000 for the continuation)")
     r.add_argument("--bootstrap-reps", type=int, default=2000)
     r.add_argument("--refresh", action="store_true", help="recompute points made under other evaluation code")
     st = sub.add_parser("status")
