@@ -30,7 +30,7 @@ $(STAMP):
 setup: $(STAMP)
 
 test: setup
-	$(VENV)/bin/python -m pytest -q
+	$(VENV)/bin/python -m pytest -q --durations=15
 
 restore: setup
 	$(VENV)/bin/python -m cfb_lib.store restore
