@@ -203,6 +203,12 @@ def snapshots(run_dir: Path) -> dict[int, Path]:
     return dict(sorted(out.items()))
 
 
+def runs_past(update: int, study: Path = STUDY) -> list[Path]:
+    """The run folders under `study` with a curve and a snapshot at `update` updates or later."""
+    return sorted(p for p in study.iterdir() if (p / "curve.csv").exists() and (p / "arm.json").exists()
+                  and max(snapshots(p), default=0) >= update)
+
+
 def minutes(run_dir: Path, update: int) -> float:
     """Training minutes of the pieces up to `update` (the snapshot's record), or NaN."""
     try:
@@ -268,8 +274,7 @@ def report(P: dict, update: int, reps: int, refresh: bool = False) -> None:
             print(f"{run_dir.name}: no snapshot at {update}; skipped", flush=True)
             continue
         report_point(P, run_dir, update, refresh)
-    for run_dir in sorted(p for p in STUDY.iterdir() if (p / "curve.csv").exists() and (p / "arm.json").exists()
-                          and max(snapshots(run_dir), default=0) >= update):  # a run still short of it keeps its copy
+    for run_dir in runs_past(update):  # a run still short of `update` keeps its committed copy
         common.atomic_copy(run_dir / "curve.csv", CURVES / f"{run_dir.name}.csv")  # committed, as the points
         common.atomic_copy(run_dir / "arm.json", CURVES / f"{run_dir.name}.json")
     points = {rec["run"]: rec for rec in map(common.read_json, sorted(POINTS.glob("*.json"))) if rec["update"] == update}

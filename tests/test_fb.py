@@ -699,6 +699,17 @@ def test_screen_arms_change_only_their_lever_and_the_time_scale_arm_has_its_own_
         S.arm_sections(P, ["fb.actor_evry=2"])
 
 
+def test_screen_report_copies_curves_only_from_runs_past_the_update(tmp_path):
+    S = _fb_screen()
+    for name, snaps in (("done", (30_000, 60_000)), ("short", (30_000,)), ("fresh", ()), ("longer", (90_000,))):
+        (tmp_path / name).mkdir()
+        for f in ("curve.csv", "arm.json", *(f"model_{u}.pt" for u in snaps)):
+            (tmp_path / name / f).write_text("x")
+    (tmp_path / "no_curve").mkdir()
+    (tmp_path / "no_curve" / "model_60000.pt").write_text("x")
+    assert [p.name for p in S.runs_past(60_000, tmp_path)] == ["done", "longer"]
+
+
 def test_a_finished_run_kept_without_its_checkpoint_is_taken_not_retrained(tmp_path):
     cfg = tiny_cfg(num_steps=10, checkpoint_every=5)
     run = tmp_path / "run"
