@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import io
+import json
 import re
 import sys
 import time
@@ -219,6 +220,27 @@ def minutes(run_dir: Path, update: int) -> float:
     return round(float(np.sum(secs)) / 60, 1) if secs else float("nan")
 
 
+def point_key(model_path: Path, env, evc) -> dict:
+    """What a point is keyed on (the model's bytes, the env and evaluation settings, the penalties), in the
+    form it has once written as JSON (lists, not tuples), so that a stored point compares equal to it."""
+    return json.loads(json.dumps({"model": common.file_digest(model_path), "env": str(env), "eval": str(evc),
+                                  "penalties": PENALTIES}))
+
+
+def cached_point(path: Path, key: dict, code: str) -> dict | None:
+    """The stored point at `path` if it was computed for `key` (kept with a warning when the evaluation code
+    has changed since), else None."""
+    if not path.exists():
+        return None
+    old = common.read_json(path)
+    if old.get("key") != key:
+        return None
+    if old.get("code") != code:
+        print(f"{path.relative_to(ROOT) if path.is_relative_to(ROOT) else path}: computed under other evaluation "
+              f"code ({old.get('code')}, now {code}); kept (--refresh recomputes)", flush=True)
+    return old
+
+
 def report_point(P: dict, run_dir: Path, update: int, refresh: bool = False) -> dict:
     """The ranking measures of one run's snapshot, kept in `POINTS` and keyed on the model's bytes and the
     evaluation settings. A point computed under other code is kept with a warning (as the stages keep a
@@ -226,16 +248,11 @@ def report_point(P: dict, run_dir: Path, update: int, refresh: bool = False) -> 
     arm = common.read_json(run_dir / "arm.json")
     model_path = snapshots(run_dir)[update]
     env, evc, cfg, ds, _ = run_setup(P, arm["arm"], arm["sets"], arm["seed"], update)
-    key = {"model": common.file_digest(model_path), "env": str(env), "eval": str(evc), "penalties": PENALTIES}
+    key = point_key(model_path, env, evc)
     code = common.code_digest(["cfb", "fb", "evaluation"])
     path = POINTS / f"{run_dir.name}_{update}.json"
-    if path.exists() and not refresh:
-        old = common.read_json(path)
-        if old.get("key") == key:
-            if old.get("code") != code:
-                print(f"{path.relative_to(ROOT)}: computed under other evaluation code ({old.get('code')}, now "
-                      f"{code}); kept (--refresh recomputes)", flush=True)
-            return old
+    if not refresh and (old := cached_point(path, key, code)) is not None:
+        return old
     t0 = time.perf_counter()
     model = fb_lib.load_model(model_path)
     labels = cfb.inference_labels(ds, cfg.inference_labels, arm["seed"])

@@ -710,6 +710,26 @@ def test_screen_report_copies_curves_only_from_runs_past_the_update(tmp_path):
     assert [p.name for p in S.runs_past(60_000, tmp_path)] == ["done", "longer"]
 
 
+def test_screen_report_reuses_a_written_point_and_recomputes_for_another_model(tmp_path):
+    """A point read back from its JSON file matches the key it was written with (the penalties are a tuple
+    in code and a list in JSON: once they never compared equal, and every report re-evaluated every point)."""
+    from cfb_lib import common, config
+    from cfb_lib import evaluation as ev
+
+    S = _fb_screen()
+    P = config.load_params(Path(__file__).resolve().parents[1] / "params.yaml")
+    env, evc = from_dict(ev.EnvConfig, P["env"], "env"), from_dict(ev.EvalConfig, P["evaluation"], "evaluation")
+    model = tmp_path / "model_60000.pt"
+    model.write_bytes(b"weights")
+    key = S.point_key(model, env, evc)
+    common.write_json(tmp_path / "point.json", {"key": key, "code": "c1", "returns": {}})
+    assert S.cached_point(tmp_path / "point.json", key, "c1")["code"] == "c1"
+    assert S.cached_point(tmp_path / "point.json", key, "c2")["code"] == "c1"  # other code: kept, with a warning
+    model.write_bytes(b"other weights")
+    assert S.cached_point(tmp_path / "point.json", S.point_key(model, env, evc), "c1") is None
+    assert S.cached_point(tmp_path / "missing.json", key, "c1") is None
+
+
 def test_a_finished_run_kept_without_its_checkpoint_is_taken_not_retrained(tmp_path):
     cfg = tiny_cfg(num_steps=10, checkpoint_every=5)
     run = tmp_path / "run"
