@@ -30,7 +30,7 @@ $(STAMP):
 setup: $(STAMP)
 
 test: setup
-	$(VENV)/bin/python -m pytest -q --durations=15
+	$(VENV)/bin/python -m pytest -q -n 2 --dist loadfile --durations=15
 
 restore: setup
 	$(VENV)/bin/python -m cfb_lib.store restore

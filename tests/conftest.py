@@ -30,3 +30,12 @@ def scratch_lib(tmp_path, monkeypatch) -> ScratchLib:
     shutil.copytree(common.LIB_DIR, root, ignore=shutil.ignore_patterns("__pycache__"))
     monkeypatch.setattr(common, "LIB_DIR", root)
     return ScratchLib(root)
+
+
+SLOW_FIRST = ("test_pipeline.py",)
+"""files whose tests start first: with `pytest -n 2 --dist loadfile` (make test) the smoke pipeline (the
+longest file by far) then runs on one worker while the other worker takes every other file"""
+
+
+def pytest_collection_modifyitems(config, items):
+    items.sort(key=lambda item: item.path.name not in SLOW_FIRST)  # stable: the order within a file is kept

@@ -2,7 +2,8 @@
 
 The end-to-end tests copy the repository into two temporary folders at the smoke profile: the Ray sweep
 runs the whole pipeline in one (every notebook executed by papermill, every item recorded in dvc.lock),
-`dvc repro` runs the items of one seed in the other meanwhile, and their common outputs must be equal;
+`dvc repro` runs one FB item (and the collection it needs) in the other meanwhile, and their common outputs
+must be equal;
 the committed outputs stay as they are.
 """
 
@@ -84,9 +85,12 @@ def snapshot(root: Path) -> dict[str, int]:
     return {str(p.relative_to(root)): p.stat().st_mtime_ns for p in paths if p.exists()}
 
 
-SERIAL_STAGES = ("fb@1", "classifiers@1", "td7@1")
-"""what the serial `dvc repro` of the smoke test runs (with the stages they need: check, collect@<context>),
-to compare with the same items of the Ray sweep's run of the whole pipeline"""
+SERIAL_STAGES = ("fb@1",)
+"""what the serial `dvc repro` of the smoke test runs (with the stages it needs: check, collect@train), to
+compare with the same items of the Ray sweep's run of the whole pipeline: one trained item and one collection
+exercise how the sweep runs an item (its own process, thread count, environment, seed); that the classifiers
+and TD7 are deterministic in one process is tested on their own (test_classifiers, test_td7), so they are not
+trained a second time here (the serial run shares the two cores with the sweep)"""
 
 
 @pytest.fixture(scope="module")
@@ -171,21 +175,18 @@ def test_executed_notebooks_carry_no_machine_paths(tmp_path):
 @pytest.mark.slow
 def test_ray_sweep_gives_what_serial_dvc_repro_gives(smoke_repo):
     """Items run side by side by the sweep (separate processes, one thread each) equal the serial run's."""
-    full, _, serial, env, _ = smoke_repo
+    full, _, serial, env, serial_env = smoke_repo
     seeds = config.load_params(full / "params.yaml")["seeds"]
     assert len(seeds) >= 2  # several independent items ran side by side
     out = (full / "sweep.log").read_text()
     assert "fb@1 finished" in out and "collect@top_left finished" in out and "results finished" in out
-    metrics = ["metrics/fb_seed1.json", "metrics/clf_seed1.json", "metrics/td7/seed1.json",
-               *(str(p.relative_to(serial)) for p in (serial / "metrics/collect").glob("*.json"))]
-    assert len(metrics) == 7
-    for f in metrics:
+    ran = subprocess.run([".venv/bin/dvc", "status", *SERIAL_STAGES, "--with-deps"], cwd=serial, env=serial_env,
+                         capture_output=True, text=True)
+    assert ran.returncode == 0 and "changed" not in ran.stdout, ran.stdout  # the serial items are in its dvc.lock
+    for f in ["metrics/fb_seed1.json", "metrics/collect/train.json"]:
         mine, ref = (json.loads((r / f).read_text()) for r in (full, serial))
         assert compare.without_timings(mine) == compare.without_timings(ref), f
-    for f in ["metrics/fb_seed1_curve.csv", "metrics/td7/seed1_curves.csv", "data/models/fb/seed1.pt",
-              *(str(p.relative_to(serial)) for p in (serial / "data/datasets").glob("*.npz")),
-              *(str(p.relative_to(serial)) for p in (serial / "data/models/clf/seed1").glob("*.pt")),
-              *(str(p.relative_to(serial)) for p in (serial / "data/models/td7/seed1").glob("*"))]:
+    for f in ["metrics/fb_seed1_curve.csv", "data/models/fb/seed1.pt", "data/datasets/train.npz"]:
         assert (full / f).read_bytes() == (serial / f).read_bytes(), f
     status = subprocess.run([".venv/bin/dvc", "status"], cwd=full, env=env, capture_output=True, text=True)
     assert status.returncode == 0 and "changed" not in status.stdout, status.stdout
