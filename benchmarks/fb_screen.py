@@ -67,9 +67,9 @@ ARMS: dict[str, list[str]] = {
     "ar4_actor_every2": ["env.action_repeat=4", "fb.actor_every=2"],
     "ar4_lr_decay": ["env.action_repeat=4", "fb.lr_decay_steps=60000"],  # to lr_decay_to (0.1x) by 60k
 }
-"""the levers of the screen, each alone, and the pairs the first results suggest (k = 4 gains the far targets
-and loses the near one: with the actor levers; past 60k its returns jump between evaluations, F's greedy
-policy with them: with every learning rate decayed to 0.1x by 60k); other pairs are named with --set"""
+"""the levers of the screen, each alone, and the pairs the first results suggest: k = 4 gains the far targets
+and loses the near one (paired with the actor levers), and past 60k its returns and F's greedy policy jump
+between evaluations (paired with a learning-rate decay); other pairs are named with --set"""
 SCREEN_FB = {"num_steps": 60_000, "eval_every": 10_000, "checkpoint_every": 5_000, "snapshot_every": 30_000,
              "actor_ema": 0.001, "device": "cpu"}
 """what every screening run shares: 60k updates, evaluations every 10k, an averaged actor (~1k-update window)"""
