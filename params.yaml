@@ -82,6 +82,7 @@ fb:                      # Forward-Backward (paper: Table 3 = profiles/paper.yam
     actor_hidden_dim: 128
     actor_hidden_layers: 2
     b_input: state       # state (the paper) | position (B sees x, y only)
+    fourier_freqs: []    # cycles per metre of sin/cos features of x and y added to every network's input ([]: raw, the paper's)
   lr: 0.0003             # paper 1e-4 (docs/fb_study.md)
   lr_f: null             # per-network learning rates (null: lr)
   lr_b: null

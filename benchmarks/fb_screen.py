@@ -26,7 +26,8 @@ ceiling in `top_left` (penalties 0.1 / 0.3 / 1 / 10) against FB there. Each such
 return) is kept in `results/fb_screen/points/` and each run's curve in `results/fb_screen/curves/`, both
 committed, so the table and figure need no model files and a re-run evaluates only new snapshots. It writes
 `screen.csv` (one row per run), `summary.csv` (IQM over seeds' pooled episodes with 95 % CIs per arm),
-`ranking.md` and `figures/fb_screen.{png,pdf}` (curves per arm and task; the default arm, imported from the
+`ranking.md`, `effects.md` (how far each arm moved each task against the default's actor, and how far it
+stays below the train bar) and `figures/fb_screen.{png,pdf}` (curves per arm and task; the default arm, imported from the
 fb@<s> stage runs, has no averaged-actor or critic-greedy curve).
 """
 
@@ -66,6 +67,7 @@ ARMS: dict[str, list[str]] = {
     "ar4_lr_actor": ["env.action_repeat=4", "fb.lr_actor=1.0e-4"],
     "ar4_actor_every2": ["env.action_repeat=4", "fb.actor_every=2"],
     "ar4_lr_decay": ["env.action_repeat=4", "fb.lr_decay_steps=60000"],  # to lr_decay_to (0.1x) by 60k
+    "fourier_low": ["fb.arch.fourier_freqs=[1.25, 2.5, 5.0]"],  # wavelengths 80 / 40 / 20 cm (the probe's 10, 5 cm left out)
 }
 """the levers of the screen, each alone, and the pairs the first results suggest: k = 4 gains the far targets
 and loses the near one (paired with the actor levers), and past 60k its returns and F's greedy policy jump
@@ -75,6 +77,8 @@ SCREEN_FB = {"num_steps": 60_000, "eval_every": 10_000, "checkpoint_every": 5_00
 """what every screening run shares: 60k updates, evaluations every 10k, an averaged actor (~1k-update window)"""
 PENALTIES = (0.1, 0.3, 1.0, 10.0)
 CEILING_CONTEXT = "top_left"
+TRAIN_BAR = {"reach_top_left": 850, "reach_top_right": 600, "reach_bottom_left": 500, "reach_bottom_right": 300}
+"""the train-context reward-z IQM an adopted default must reach (issue's acceptance), per train task"""
 
 
 def dataset_path(action_repeat: int) -> Path:
@@ -332,9 +336,37 @@ def report(P: dict, update: int, reps: int, refresh: bool = False) -> None:
     common.atomic_write_text(RESULTS / f"summary{sfx}.csv", pd.DataFrame(summ).to_csv(index=False))
     rank = ranking(pd.DataFrame(summ), table)
     common.atomic_write_text(RESULTS / f"ranking{sfx}.md", rank.to_markdown(index=False) + "\n")
+    effects = lever_effects(pd.DataFrame(summ))
+    if len(effects):  # needs the default arm at this update
+        common.atomic_write_text(RESULTS / f"effects{sfx}.md", effects.to_markdown(index=False) + "\n")
     plot_curves()
     print(table.to_string(index=False))
     print(rank.to_string(index=False))
+    print(effects.to_string(index=False))
+
+
+def lever_effects(summary: pd.DataFrame, baseline: tuple[str, str] = ("default", "actor")) -> pd.DataFrame:
+    """How far each arm moved each train task: per arm, its best way of acting (highest mean of the four
+    pooled IQMs), the IQM difference per task against `baseline` (arm, action) at the same update, and how
+    far the arm stays below `TRAIN_BAR` on each task (0 where it passes). Rows best first."""
+    s = summary[summary["task"].isin(envs.TASKS)]
+    rows = []
+    for u, su in s.groupby("update"):
+        iqm = {k: g.set_index("task")["iqm"].reindex(list(envs.TASKS)) for k, g in su.groupby(["arm", "action"])}
+        seeds = su.groupby(["arm", "action"])["n_seeds"].max()
+        if baseline not in iqm:
+            continue
+        base = iqm[baseline]
+        for arm in sorted({a for a, _ in iqm}):
+            action = max((k for k in iqm if k[0] == arm), key=lambda k: iqm[k].mean())[1]
+            v = iqm[(arm, action)]
+            short = lambda t: f"{max(TRAIN_BAR[t] - v[t], 0.0):.0f}"  # noqa: E731
+            rows.append({"arm": arm, "action": action, "update": u, "seeds": int(seeds[(arm, action)]),
+                         **{f"Δ {t.removeprefix('reach_').replace('_', ' ')}": round(float(v[t] - base[t]), 1)
+                            for t in envs.TASKS},
+                         "Δ mean of 4": round(float(v.mean() - base.mean()), 1),
+                         "short of the bar (TL / TR / BL / BR)": " / ".join(short(t) for t in envs.TASKS)})
+    return pd.DataFrame(rows).sort_values("Δ mean of 4", ascending=False) if rows else pd.DataFrame(rows)
 
 
 def ranking(summary: pd.DataFrame, table: pd.DataFrame) -> pd.DataFrame:

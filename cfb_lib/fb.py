@@ -328,11 +328,17 @@ def _flat(d: dict, prefix: str = "") -> dict:
 NEUTRAL = {"actor_ema": 0.0, "actor_every": 1, "actor_steps": 1}
 """settings added after runs were stored, at the value that leaves training as it was: left out of run keys and
 config checks at that value, so the stored runs keep their folders and resume"""
+NEUTRAL_ARCH = {"fourier_freqs": []}
+"""the same for `FBArch` fields (compared as lists: a config read back from JSON holds lists, not tuples)"""
 
 
 def config_key(cfg_dict: dict) -> dict:
-    """The config as it keys a run: `NEUTRAL` settings at their neutral value left out."""
-    return {k: v for k, v in cfg_dict.items() if not (k in NEUTRAL and v == NEUTRAL[k])}
+    """The config as it keys a run: `NEUTRAL` (and `NEUTRAL_ARCH`) settings at their neutral value left out."""
+    out = {k: v for k, v in cfg_dict.items() if not (k in NEUTRAL and v == NEUTRAL[k])}
+    if isinstance(out.get("arch"), dict):
+        out["arch"] = {k: v for k, v in out["arch"].items()
+                       if not (k in NEUTRAL_ARCH and list(v) == NEUTRAL_ARCH[k])}
+    return out
 
 
 def _config_diff(saved: dict, cfg: FBConfig) -> list[str]:
@@ -426,8 +432,9 @@ def train(cfg: FBConfig, data: dict[str, np.ndarray], out_dir, *, eval_fn: Calla
     if cfg.standardize_obs:  # the networks train on z-scored observations; the model keeps the statistics
         agent.model.obs_loc.copy_(ds["observation"].mean(0))
         agent.model.obs_scale.copy_(ds["observation"].std(0).clamp_min(1e-6))
-        ds["observation"] = agent.model.normalize(ds["observation"])
-        ds["next_observation"] = agent.model.normalize(ds["next_observation"])
+    if cfg.standardize_obs or cfg.arch.fourier_freqs:  # encoded once: the networks see model.encode(obs)
+        ds["observation"] = agent.model.encode(ds["observation"])  # [N, arch.input_dim]
+        ds["next_observation"] = agent.model.encode(ds["next_observation"])
     gen = torch.Generator(device=device)
     gen.manual_seed(cfg.seed)
     step, curve = 0, []

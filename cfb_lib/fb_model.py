@@ -66,6 +66,9 @@ class FBArch:
     """hidden layers of the actor trunk"""
     b_input: str = "state"
     """what B sees: 'state' (the paper: position and velocity) or 'position' (x, y only, controllable_agent's maze goal space)"""
+    fourier_freqs: tuple[float, ...] = ()
+    """position Fourier features: for each f (cycles per metre) sin and cos of 2πf·x and 2πf·y join what F, B and
+    the actor see (x, y: the first two observation entries); () = raw inputs (the paper)"""
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -73,7 +76,18 @@ class FBArch:
             if f.name == "b_input":
                 _require(v in ("state", "position"), f.name, "must be 'state' or 'position'", v)
                 continue
+            if f.name == "fourier_freqs":
+                self.fourier_freqs = tuple(float(x) for x in v)
+                _require(all(math.isfinite(x) and x > 0 for x in self.fourier_freqs), f.name,
+                         "must be positive finite frequencies (cycles per metre)", v)
+                _require(not self.fourier_freqs or self.obs_dim >= 2, f.name, "needs obs_dim >= 2 (x, y)", v)
+                continue
             _require(isinstance(v, int) and not isinstance(v, bool) and v >= 1, f.name, "must be an integer >= 1", v)
+
+    @property
+    def input_dim(self) -> int:
+        """what the networks see per state: the observation, then 4 Fourier features per frequency"""
+        return self.obs_dim + 4 * len(self.fourier_freqs)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -102,8 +116,8 @@ class ForwardMap(nn.Module):
 
     def __init__(self, arch: FBArch):
         super().__init__()
-        self.pre_sa = _preprocessor(arch.obs_dim + arch.action_dim, arch)
-        self.pre_sz = _preprocessor(arch.obs_dim + arch.z_dim, arch)
+        self.pre_sa = _preprocessor(arch.input_dim + arch.action_dim, arch)
+        self.pre_sz = _preprocessor(arch.input_dim + arch.z_dim, arch)
         h = 2 * arch.preprocessor_output_dim
         self.heads = nn.ModuleList(mlp(h, arch.f_hidden_dim, arch.f_hidden_layers, arch.z_dim) for _ in range(2))
 
@@ -113,15 +127,19 @@ class ForwardMap(nn.Module):
 
 
 class BackwardMap(nn.Module):
-    """B(s): MLP, then L2-normalised onto the sphere of radius sqrt(d)."""
+    """B(s): MLP, then L2-normalised onto the sphere of radius sqrt(d). Its input is the encoded state
+    (`FBModel.encode`); with b_input 'position' only x, y and their Fourier features."""
 
     def __init__(self, arch: FBArch):
         super().__init__()
-        self.position_only = arch.b_input == "position"
-        self.net = mlp(2 if self.position_only else arch.obs_dim, arch.b_hidden_dim, arch.b_hidden_layers, arch.z_dim)
+        self.position_only, self.obs_dim = arch.b_input == "position", arch.obs_dim
+        n_in = arch.input_dim - (arch.obs_dim - 2 if self.position_only else 0)
+        self.net = mlp(n_in, arch.b_hidden_dim, arch.b_hidden_layers, arch.z_dim)
 
     def forward(self, obs: Tensor) -> Tensor:
-        return project_z(self.net(obs[..., :2] if self.position_only else obs).float())  # [n, d]
+        if self.position_only:  # x, y and the Fourier columns after the observation
+            obs = torch.cat([obs[..., :2], obs[..., self.obs_dim:]], -1)
+        return project_z(self.net(obs).float())  # [n, d]
 
 
 class Actor(nn.Module):
@@ -129,8 +147,8 @@ class Actor(nn.Module):
 
     def __init__(self, arch: FBArch):
         super().__init__()
-        self.pre_s = _preprocessor(arch.obs_dim, arch)
-        self.pre_sz = _preprocessor(arch.obs_dim + arch.z_dim, arch)
+        self.pre_s = _preprocessor(arch.input_dim, arch)
+        self.pre_sz = _preprocessor(arch.input_dim + arch.z_dim, arch)
         self.trunk = mlp(2 * arch.preprocessor_output_dim, arch.actor_hidden_dim, arch.actor_hidden_layers,
                          arch.action_dim)
 
@@ -172,10 +190,21 @@ class FBModel(nn.Module):
         # observation standardisation (FBConfig.standardize_obs): identity unless set from the data
         self.register_buffer("obs_loc", torch.zeros(self.arch.obs_dim))  # [obs_dim]
         self.register_buffer("obs_scale", torch.ones(self.arch.obs_dim))  # [obs_dim]
+        # cycles per metre of the position features (FBArch.fourier_freqs); rebuilt from arch, not saved
+        self.register_buffer("freqs", torch.tensor(self.arch.fourier_freqs, dtype=torch.float32), persistent=False)
 
     def normalize(self, obs: Tensor) -> Tensor:
-        """What the networks see: (obs - obs_loc) / obs_scale (the identity unless standardize_obs was on)."""
+        """(obs - obs_loc) / obs_scale (the identity unless standardize_obs was on)."""
         return (obs - self.obs_loc) / self.obs_scale
+
+    def encode(self, obs: Tensor) -> Tensor:
+        """What the networks see: the normalised observation, then sin and cos of 2πf·x and 2πf·y of the raw
+        position for each f in `freqs` (none by default); obs [n, obs_dim] -> [n, arch.input_dim]."""
+        x = self.normalize(obs)
+        if not len(self.freqs):
+            return x
+        ang = (2 * math.pi) * obs[..., :2, None] * self.freqs  # [n, 2, k]
+        return torch.cat([x, torch.sin(ang).flatten(-2), torch.cos(ang).flatten(-2)], -1)  # [n, obs_dim + 4k]
 
     @property
     def device(self) -> torch.device:
@@ -193,7 +222,7 @@ class FBModel(nn.Module):
                              f"{tuple(next_obs.shape)} and {tuple(rewards.shape)}")
         z = torch.zeros(self.arch.z_dim, device=self.device)  # [d]
         for i in range(0, rewards.shape[0], batch_size):
-            B = self.backward_map(self.normalize(next_obs[i:i + batch_size]))  # [k, d]
+            B = self.backward_map(self.encode(next_obs[i:i + batch_size]))  # [k, d]
             z += rewards[i:i + batch_size] @ B  # [k] @ [k, d] -> [d]
         return z / rewards.shape[0]
 
@@ -205,13 +234,13 @@ class FBModel(nn.Module):
     @torch.no_grad()
     def infer_z_goal(self, goal_obs: Tensor) -> Tensor:
         """Goal-reaching task: z = B(goal) (already on the sphere); goal_obs [obs_dim] -> [d]."""
-        return self.backward_map(self.normalize(self._tensor(goal_obs).reshape(1, -1)))[0]
+        return self.backward_map(self.encode(self._tensor(goal_obs).reshape(1, -1)))[0]
 
     @torch.no_grad()
     def value(self, obs: Tensor, z: Tensor) -> Tensor:
         """Q_z at the policy's own action: min_k F_k(s, pi(s, z), z)^T z (the actor's objective); obs [n, obs_dim],
         z [d] -> [n]."""
-        obs, z = self.normalize(self._tensor(obs)), self._tensor(z)
+        obs, z = self.encode(self._tensor(obs)), self._tensor(z)
         if z.ndim == 1:
             z = z.expand(obs.shape[0], -1)  # [n, d]
         F_out = self.forward_map(obs, self.actor(obs, z), z)  # [2, n, d]
@@ -231,7 +260,7 @@ class FBModel(nn.Module):
             raise ValueError(f"unknown FB action {action!r} (choices: {', '.join(ACTIONS)})")
         if action == "average" and self.actor_avg is None:
             raise ValueError("this FB model has no averaged actor (trained with actor_ema = 0)")
-        obs, z = self.normalize(self._tensor(obs)), self._tensor(z)
+        obs, z = self.encode(self._tensor(obs)), self._tensor(z)
         if z.ndim == 1:
             z = z.expand(obs.shape[0], -1)  # [n, d]
         actor = self.actor_avg if self.actor_avg is not None and action != "actor" else self.actor

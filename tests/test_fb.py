@@ -657,10 +657,14 @@ def test_new_levers_at_their_neutral_values_keep_the_stored_runs_folders(tmp_pat
 
     cfg, data = tiny_cfg(), toy_data()
     old = {k: v for k, v in to_dict(cfg).items() if k not in fb.NEUTRAL}  # a config from before the levers
+    old["arch"] = {k: v for k, v in old["arch"].items() if k not in fb.NEUTRAL_ARCH}
     assert fb.stage_run_dir(cfg, data, tmp_path) == common.run_dir(tmp_path, "fb_seed3", old, fb.data_fingerprint(data))
     assert fb.stage_run_dir(tiny_cfg(actor_every=2), data, tmp_path) != fb.stage_run_dir(cfg, data, tmp_path)
+    fourier = tiny_cfg(arch=dataclasses.replace(cfg.arch, fourier_freqs=(2.5,)))
+    assert fb.stage_run_dir(fourier, data, tmp_path) != fb.stage_run_dir(cfg, data, tmp_path)
     assert fb._config_diff(old, cfg) == []
     assert fb._config_diff(old, tiny_cfg(actor_ema=0.1)) == ["actor_ema: checkpoint '<missing>' != config 0.1"]
+    assert fb._config_diff(old, fourier) == ["arch.fourier_freqs: checkpoint '<missing>' != config (2.5,)"]
 
 
 @pytest.mark.parametrize("kw, msg", [({"actor_every": 0}, "actor_every"), ({"actor_steps": 1.5}, "actor_steps"),
@@ -745,3 +749,53 @@ def test_a_finished_run_kept_without_its_checkpoint_is_taken_not_retrained(tmp_p
     (run / fb.PIECES_FILE).unlink()
     with pytest.raises(FileNotFoundError, match="not an FB run folder"):
         fb.run_pieces(run)
+
+
+def test_screen_lever_effects_take_each_arms_best_action_against_the_default_actor():
+    import pandas as pd
+
+    from cfb_lib import envs
+
+    S = _fb_screen()
+    rows = []
+    for arm, action, vals in (("default", "actor", (700, 10, 0, 0)), ("default", "greedy", (900, 0, 0, 0)),
+                              ("k4", "actor", (100, 700, 600, 100)), ("k4", "average", (200, 650, 500, 400))):
+        rows += [{"arm": arm, "update": 60_000, "action": action, "task": t, "n_seeds": 2, "iqm": v,
+                  "ci_low": v, "ci_high": v} for t, v in zip(envs.TASKS, vals)]
+    rows.append({"arm": "k4", "update": 60_000, "action": "ceiling_actor", "task": "FB", "n_seeds": 2, "iqm": 1e4,
+                 "ci_low": 0, "ci_high": 0})  # not a train task: ignored
+    eff = S.lever_effects(pd.DataFrame(rows)).set_index("arm")
+    assert eff.loc["k4", "action"] == "average"  # mean 437.5 beats the actor's 375
+    assert [eff.loc["k4", f"Δ {t.removeprefix('reach_').replace('_', ' ')}"] for t in envs.TASKS] == [-500, 640, 500, 400]
+    assert eff.loc["k4", "short of the bar (TL / TR / BL / BR)"] == "650 / 0 / 0 / 0"
+    assert eff.loc["default", "action"] == "greedy" and eff.index[0] == "k4"  # best first
+    assert S.lever_effects(pd.DataFrame([r for r in rows if r["arm"] != "default"])).empty  # no baseline
+
+
+def test_fourier_features_are_what_every_network_sees_and_survive_the_model_file(tmp_path):
+    arch = FBArch(**{**TINY_ARCH, "fourier_freqs": (1.25, 5.0)})
+    assert arch.input_dim == 4 + 4 * 2
+    model = fb.FBModel(arch)
+    obs = torch.tensor([[0.2, -0.1, 0.5, 0.7]])
+    enc = model.encode(obs)  # [1, 12]: x, y, vx, vy, sin(2π·1.25x), sin(2π·5x), sin(2π·1.25y), sin(2π·5y), then cos
+    want = [0.2, -0.1, 0.5, 0.7, math.sin(math.pi / 2), math.sin(2 * math.pi), math.sin(-math.pi / 4),
+            math.sin(-math.pi), math.cos(math.pi / 2), math.cos(2 * math.pi), math.cos(-math.pi / 4), math.cos(-math.pi)]
+    assert torch.allclose(enc, torch.tensor([want]), atol=1e-6)
+    assert model.forward_map.pre_sa[0].in_features == 12 + 2 and model.actor.pre_s[0].in_features == 12
+    assert fb.FBModel(FBArch(**{**TINY_ARCH, "fourier_freqs": (1.25,), "b_input": "position"})).backward_map.net[0].in_features == 2 + 4
+    # the features reach the networks: the same weights act differently when the frequencies change
+    other = fb.FBModel(FBArch(**{**TINY_ARCH, "fourier_freqs": (2.5, 10.0)}))
+    other.load_state_dict(model.state_dict())
+    z = torch.ones(arch.z_dim)
+    assert not torch.allclose(model.act(obs, z, "actor"), other.act(obs, z, "actor"))
+    # training encodes the data once, and the model file keeps the frequencies
+    cfg = tiny_cfg(arch=arch, num_steps=10, checkpoint_every=5)
+    trained = fb.train(cfg, toy_data(), tmp_path / "run", progress=False)
+    loaded = fb.load_model(tmp_path / "run" / "model.pt")
+    assert loaded.arch.fourier_freqs == (1.25, 5.0) and torch.equal(loaded.freqs, torch.tensor([1.25, 5.0]))
+    assert torch.equal(loaded.act(obs, z, "actor"), trained.act(obs, z, "actor"))
+    assert torch.equal(loaded.infer_z_goal(obs[0]), loaded.backward_map(loaded.encode(obs))[0])
+    with pytest.raises(ValueError, match="fourier_freqs"):
+        FBArch(**{**TINY_ARCH, "fourier_freqs": (0.0,)})
+    with pytest.raises(ConfigError, match="fourier_freqs"):
+        from_dict(FBArch, {"fourier_freqs": ["a"]}, "arch")
