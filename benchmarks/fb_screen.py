@@ -425,9 +425,10 @@ def plot_curves() -> None:
             if row == len(actions) - 1:
                 ax.set_xlabel("updates (k)")
     handles, labels = axes[0, 0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 6), fontsize=9, frameon=False)
+    ncol = min(len(labels), 5)
+    fig.legend(handles, labels, loc="lower center", ncol=ncol, fontsize=9, frameon=False)
     fig.suptitle("FB lever screen, train context (mean over seeds of the learning-curve evaluations)")
-    fig.tight_layout(rect=(0, 0.04, 1, 1))
+    fig.tight_layout(rect=(0, 0.015 + 0.022 * -(-len(labels) // ncol), 1, 1))  # room for the legend's rows
     for ext in ("png", "pdf"):
         fig.savefig(ROOT / f"figures/fb_screen.{ext}", dpi=130)
     plt.close(fig)

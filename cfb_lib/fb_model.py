@@ -4,7 +4,9 @@ F(s, a, z) has two preprocessors, P1(s, a) and P2(s, z), whose embeddings are co
 independent heads; B(s) is an MLP normalised onto the sphere of radius sqrt(d); the actor pi(s, z) has
 preprocessors P1(s) and P2(s, z), a trunk and a tanh. Layer normalisation + Tanh after the first layer of
 every MLP, ReLU elsewhere (paper Appendix B.2, Table 3; the defaults of `FBArch` are the paper's sizes).
-Training lives in `cfb_lib.fb`, which re-exports every name here.
+Every network sees `FBModel.encode(obs)`: the observation (standardised if trained so) and, as a lever off by
+default, Fourier features of the position (`FBArch.fourier_freqs`). Training lives in `cfb_lib.fb`, which
+re-exports every name here.
 """
 
 from __future__ import annotations
