@@ -325,19 +325,21 @@ def _flat(d: dict, prefix: str = "") -> dict:
     return out
 
 
-NEUTRAL = {"actor_ema": 0.0, "actor_every": 1, "actor_steps": 1}
-"""settings added after runs were stored, at the value that leaves training as it was: left out of run keys and
-config checks at that value, so the stored runs keep their folders and resume"""
-NEUTRAL_ARCH = {"fourier_freqs": []}
-"""the same for `FBArch` fields (compared as lists: a config read back from JSON holds lists, not tuples)"""
+NEUTRAL = {"actor_ema": 0.0, "actor_every": 1, "actor_steps": 1, "arch.fourier_freqs": []}
+"""settings added after runs were stored (dotted paths reach `arch`), at the value that leaves training as it
+was: left out of run keys and config checks at that value, so the stored runs keep their folders and resume"""
 
 
-def config_key(cfg_dict: dict) -> dict:
-    """The config as it keys a run: `NEUTRAL` (and `NEUTRAL_ARCH`) settings at their neutral value left out."""
-    out = {k: v for k, v in cfg_dict.items() if not (k in NEUTRAL and v == NEUTRAL[k])}
-    if isinstance(out.get("arch"), dict):
-        out["arch"] = {k: v for k, v in out["arch"].items()
-                       if not (k in NEUTRAL_ARCH and list(v) == NEUTRAL_ARCH[k])}
+def config_key(cfg_dict: dict, prefix: str = "") -> dict:
+    """The config as it keys a run: `NEUTRAL` settings at their neutral value left out (tuples compare as the
+    lists a config read back from JSON holds)."""
+    out = {}
+    for k, v in cfg_dict.items():
+        path = prefix + k
+        if isinstance(v, dict):
+            out[k] = config_key(v, path + ".")
+        elif not (path in NEUTRAL and (list(v) if isinstance(v, tuple) else v) == NEUTRAL[path]):
+            out[k] = v
     return out
 
 

@@ -657,7 +657,7 @@ def test_new_levers_at_their_neutral_values_keep_the_stored_runs_folders(tmp_pat
 
     cfg, data = tiny_cfg(), toy_data()
     old = {k: v for k, v in to_dict(cfg).items() if k not in fb.NEUTRAL}  # a config from before the levers
-    old["arch"] = {k: v for k, v in old["arch"].items() if k not in fb.NEUTRAL_ARCH}
+    old["arch"] = {k: v for k, v in old["arch"].items() if f"arch.{k}" not in fb.NEUTRAL}
     assert fb.stage_run_dir(cfg, data, tmp_path) == common.run_dir(tmp_path, "fb_seed3", old, fb.data_fingerprint(data))
     assert fb.stage_run_dir(tiny_cfg(actor_every=2), data, tmp_path) != fb.stage_run_dir(cfg, data, tmp_path)
     fourier = tiny_cfg(arch=dataclasses.replace(cfg.arch, fourier_freqs=(2.5,)))
