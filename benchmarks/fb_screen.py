@@ -59,6 +59,7 @@ CURVES = RESULTS / "curves"
 ARMS: dict[str, list[str]] = {
     "default": [],
     "action_repeat4": ["env.action_repeat=4"],
+    "action_repeat2": ["env.action_repeat=2"],  # the intermediate time scale: every target within ~240 decisions
     "lr_actor": ["fb.lr_actor=1.0e-4"],
     "actor_every2": ["fb.actor_every=2"],
     "actor_steps2": ["fb.actor_steps=2"],
@@ -71,7 +72,7 @@ ARMS: dict[str, list[str]] = {
 }
 """the levers of the screen, each alone, and the pairs the first results suggest: k = 4 gains the far targets
 and loses the near one (paired with the actor levers), and past 60k its returns and F's greedy policy jump
-between evaluations (paired with a learning-rate decay); other pairs are named with --set"""
+between evaluations (paired with a learning-rate decay), and k = 2 sits between the two time scales; other pairs are named with --set"""
 SCREEN_FB = {"num_steps": 60_000, "eval_every": 10_000, "checkpoint_every": 5_000, "snapshot_every": 30_000,
              "actor_ema": 0.001, "device": "cpu"}
 """what every screening run shares: 60k updates, evaluations every 10k, an averaged actor (~1k-update window)"""
@@ -124,7 +125,8 @@ def run_setup(P: dict, arm: str, sets: list[str], seed: int, steps: int):
     path = dataset_path(env.action_repeat)
     if not path.exists():
         raise SystemExit(f"{path.relative_to(ROOT)} is missing: run `fb_screen.py collect --action-repeat "
-                         f"{env.action_repeat}` (or `make restore`)")
+                         f"{env.action_repeat}`, or `make restore` where the store holds it; docs/runs.md names "
+                         f"the commit whose store holds a dropped one)")
     return env, evc, cfg, data.load_dataset(path), STUDY / f"{arm}_seed{seed}"
 
 
@@ -339,7 +341,7 @@ def report(P: dict, update: int, reps: int, refresh: bool = False) -> None:
     effects = lever_effects(pd.DataFrame(summ))
     if len(effects):  # needs the default arm at this update
         common.atomic_write_text(RESULTS / f"effects{sfx}.md", effects.to_markdown(index=False) + "\n")
-    plot_curves()
+    plot_curves(P)
     print(table.to_string(index=False))
     print(rank.to_string(index=False))
     print(effects.to_string(index=False))
@@ -390,30 +392,33 @@ def ranking(summary: pd.DataFrame, table: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows).sort_values(["mean of 4", "ascent", "ceiling margin"], ascending=False)
 
 
-def plot_curves() -> None:
+def plot_curves(P: dict) -> None:
     """figures/fb_screen.{png,pdf}: each arm's learning curve (mean over seeds of the 5-episode evaluations),
     one row per way of acting (actor, averaged actor, critic-greedy) and one column per train task."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    curves = {}
+    curves, repeat = {}, {}  # arm -> its seeds' curves; arm -> whether it changes the time scale
     for path in sorted(CURVES.glob("*.csv")):
         c = pd.read_csv(path)
         if "actor_reach_top_left" not in c:
             continue
-        curves.setdefault(common.read_json(path.with_suffix(".json"))["arm"], []).append(
-            c.dropna(subset=["actor_reach_top_left"]))
+        info = common.read_json(path.with_suffix(".json"))
+        curves.setdefault(info["arm"], []).append(c.dropna(subset=["actor_reach_top_left"]))
+        repeat[info["arm"]] = arm_sections(P, info.get("sets", []))[0].get("action_repeat", 1) > 1
     actions = (("actor", "actor"), ("average", "averaged actor"), ("greedy", "critic-greedy"))
     fig, axes = plt.subplots(len(actions), 4, figsize=(16, 9.5), sharex=True, sharey=True)
-    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    tab20 = plt.get_cmap("tab20").colors
+    colors = tab20[::2] + tab20[1::2]  # ten strong colours, then their light twins: no two arms share one
     for i, (arm, cs) in enumerate(sorted(curves.items())):
         g = pd.concat(cs).groupby("step")
         c = g.mean(numeric_only=True)[g.size() == len(cs)].reset_index()  # steps every seed has reached
         for row, (a, _) in enumerate(actions):
             for ax, t in zip(axes[row], envs.TASKS):
                 if f"{a}_{t}" in c:
-                    ax.plot(c["step"] / 1e3, c[f"{a}_{t}"], "-o", ms=3, lw=2.2 if arm == "default" else 1.4,
+                    ax.plot(c["step"] / 1e3, c[f"{a}_{t}"], "-o" if repeat[arm] or arm == "default" else "--o",
+                            ms=3, lw=2.2 if arm == "default" else 1.4,
                             color="black" if arm == "default" else colors[i % len(colors)],
                             label=f"{arm} (seeds: {len(cs)})")
     for row, (_, name) in enumerate(actions):
@@ -427,7 +432,8 @@ def plot_curves() -> None:
     handles, labels = axes[0, 0].get_legend_handles_labels()
     ncol = min(len(labels), 5)
     fig.legend(handles, labels, loc="lower center", ncol=ncol, fontsize=9, frameon=False)
-    fig.suptitle("FB lever screen, train context (mean over seeds of the learning-curve evaluations)")
+    fig.suptitle("FB lever screen, train context (mean over seeds of the learning-curve evaluations; "
+                 "solid: time-scale arms, dashed: k = 1)")
     fig.tight_layout(rect=(0, 0.015 + 0.022 * -(-len(labels) // ncol), 1, 1))  # room for the legend's rows
     for ext in ("png", "pdf"):
         fig.savefig(ROOT / f"figures/fb_screen.{ext}", dpi=130)
