@@ -69,10 +69,14 @@ ARMS: dict[str, list[str]] = {
     "ar4_actor_every2": ["env.action_repeat=4", "fb.actor_every=2"],
     "ar4_lr_decay": ["env.action_repeat=4", "fb.lr_decay_steps=60000"],  # to lr_decay_to (0.1x) by 60k
     "fourier_low": ["fb.arch.fourier_freqs=[1.25, 2.5, 5.0]"],  # wavelengths 80 / 40 / 20 cm (the probe's 10, 5 cm left out)
+    "ar2_zmix08": ["env.action_repeat=2", "fb.z_mix_ratio=0.8"],  # more goal-like training z: reach tasks' z is B of the target
+    "ar2_z200": ["env.action_repeat=2", "fb.arch.z_dim=200"],  # a larger rank for F·B: z_dim 50 lost most of the near task
 }
 """the levers of the screen, each alone, and the pairs the first results suggest: k = 4 gains the far targets
 and loses the near one (paired with the actor levers), and past 60k its returns and F's greedy policy jump
-between evaluations (paired with a learning-rate decay), and k = 2 sits between the two time scales; other pairs are named with --set"""
+between evaluations (paired with a learning-rate decay), and k = 2 sits between the two time scales; at k = 2 the
+near task is still lost as the far ones are gained, so the rank of F·B (z_dim) and the training z's goal share are tried there;
+other pairs are named with --set"""
 SCREEN_FB = {"num_steps": 60_000, "eval_every": 10_000, "checkpoint_every": 5_000, "snapshot_every": 30_000,
              "actor_ema": 0.001, "device": "cpu"}
 """what every screening run shares: 60k updates, evaluations every 10k, an averaged actor (~1k-update window)"""
