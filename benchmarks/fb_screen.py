@@ -71,6 +71,7 @@ ARMS: dict[str, list[str]] = {
     "fourier_low": ["fb.arch.fourier_freqs=[1.25, 2.5, 5.0]"],  # wavelengths 80 / 40 / 20 cm (the probe's 10, 5 cm left out)
     "ar2_zmix08": ["env.action_repeat=2", "fb.z_mix_ratio=0.8"],  # more goal-like training z: reach tasks' z is B of the target
     "ar2_z200": ["env.action_repeat=2", "fb.arch.z_dim=200"],  # a larger rank for F·B: z_dim 50 lost most of the near task
+    "ar2_lr_decay": ["env.action_repeat=2", "fb.lr_decay_steps=150000"],  # k = 2 with every lr on a cosine to 0.1x by 150k
 }
 """the levers of the screen, each alone, and the pairs the first results suggest: k = 4 gains the far targets
 and loses the near one (paired with the actor levers), and past 60k its returns and F's greedy policy jump
