@@ -72,11 +72,13 @@ ARMS: dict[str, list[str]] = {
     "ar2_zmix08": ["env.action_repeat=2", "fb.z_mix_ratio=0.8"],  # more goal-like training z: reach tasks' z is B of the target
     "ar2_z200": ["env.action_repeat=2", "fb.arch.z_dim=200"],  # a larger rank for F·B: z_dim 50 lost most of the near task
     "ar2_lr_decay": ["env.action_repeat=2", "fb.lr_decay_steps=150000"],  # k = 2 with every lr on a cosine to 0.1x by 150k
+    "ar2_batch512": ["env.action_repeat=2", "fb.batch_size=512"],  # k = 2 at the paper's batch (the default halves it)
 }
 """the levers of the screen, each alone, and the pairs the first results suggest: k = 4 gains the far targets
 and loses the near one (paired with the actor levers), and past 60k its returns and F's greedy policy jump
 between evaluations (paired with a learning-rate decay), and k = 2 sits between the two time scales; at k = 2 the
-near task is still lost as the far ones are gained, so the rank of F·B (z_dim) and the training z's goal share are tried there;
+near task is still lost as the far ones are gained, so the rank of F·B (z_dim) and the training z's goal share are tried there,
+and for its late jumps a decaying learning rate and the paper's batch (a less noisy FB loss, at 2.7x the cost per update);
 other pairs are named with --set"""
 SCREEN_FB = {"num_steps": 60_000, "eval_every": 10_000, "checkpoint_every": 5_000, "snapshot_every": 30_000,
              "actor_ema": 0.001, "device": "cpu"}
