@@ -27,8 +27,9 @@ return) is kept in `results/fb_screen/points/` and each run's curve in `results/
 committed, so the table and figure need no model files and a re-run evaluates only new snapshots. It writes
 `screen.csv` (one row per run), `summary.csv` (IQM over seeds' pooled episodes with 95 % CIs per arm),
 `ranking.md`, `effects.md` (how far each arm moved each task against the default's actor, and how far it
-stays below the train bar) and `figures/fb_screen.{png,pdf}` (curves per arm and task; the default arm, imported from the
-fb@<s> stage runs, has no averaged-actor or critic-greedy curve).
+stays below the train bar), `figures/fb_screen.{png,pdf}` (curves per arm and task; the default arm, imported from the
+fb@<s> stage runs, has no averaged-actor or critic-greedy curve) and `figures/fb_screen_bars{,_150k}.{png,pdf}` (each
+arm's IQM per task with its CI at its best way of acting, against the train bar).
 """
 
 from __future__ import annotations
@@ -349,6 +350,7 @@ def report(P: dict, update: int, reps: int, refresh: bool = False) -> None:
     if len(effects):  # needs the default arm at this update
         common.atomic_write_text(RESULTS / f"effects{sfx}.md", effects.to_markdown(index=False) + "\n")
     plot_curves(P)
+    plot_bars(pd.DataFrame(summ), ROOT / f"figures/fb_screen_bars{sfx}")
     print(table.to_string(index=False))
     print(rank.to_string(index=False))
     print(effects.to_string(index=False))
@@ -366,8 +368,7 @@ def lever_effects(summary: pd.DataFrame, baseline: tuple[str, str] = ("default",
         if baseline not in iqm:
             continue
         base = iqm[baseline]
-        for arm in sorted({a for a, _ in iqm}):
-            action = max((k for k in iqm if k[0] == arm), key=lambda k: iqm[k].mean())[1]
+        for arm, action in sorted(best_actions(su).items()):
             v = iqm[(arm, action)]
             short = lambda t: f"{max(TRAIN_BAR[t] - v[t], 0.0):.0f}"  # noqa: E731
             rows.append({"arm": arm, "action": action, "update": u, "seeds": int(seeds[(arm, action)]),
@@ -444,6 +445,57 @@ def plot_curves(P: dict) -> None:
     fig.tight_layout(rect=(0, 0.015 + 0.022 * -(-len(labels) // ncol), 1, 1))  # room for the legend's rows
     for ext in ("png", "pdf"):
         fig.savefig(ROOT / f"figures/fb_screen.{ext}", dpi=130)
+    plt.close(fig)
+
+
+def best_actions(summary: pd.DataFrame) -> dict[str, str]:
+    """Each arm's best way of acting at one update: the action with the highest mean of the four pooled IQMs."""
+    s = summary[summary["task"].isin(envs.TASKS)]
+    mean = s.groupby(["arm", "action"])["iqm"].mean()  # [arm x action] mean of the four tasks
+    return {arm: g.idxmax()[1] for arm, g in mean.groupby(level="arm")}
+
+
+def plot_bars(summary: pd.DataFrame, stem: Path) -> None:
+    """`stem`.{png,pdf}: per train task, each arm's pooled IQM with its 95 % CI at its best way of acting,
+    best arm on top, against the train bar (dashed). One update per figure (the report's)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    best = best_actions(summary)
+    s = summary[summary["task"].isin(envs.TASKS)]
+    rows = {arm: s[(s["arm"] == arm) & (s["action"] == a)].set_index("task").loc[list(envs.TASKS)]
+            for arm, a in best.items()}
+    order = sorted(rows, key=lambda arm: rows[arm]["iqm"].mean())  # bottom to top: best arm on top
+    names = [f"{arm} ({best[arm].replace('average', 'averaged actor').replace('greedy', 'critic-greedy')}, "
+             f"{(n := int(rows[arm]['n_seeds'].max()))} seed{'s' if n > 1 else ''})" for arm in order]
+    y = np.arange(len(order))
+    fig, axes = plt.subplots(1, 5, figsize=(17, 0.42 * len(order) + 1.9), sharey=True)
+    for ax, t in zip(axes, envs.TASKS):
+        v = np.array([rows[arm].loc[t, "iqm"] for arm in order])
+        err = np.array([[v[i] - rows[arm].loc[t, "ci_low"], rows[arm].loc[t, "ci_high"] - v[i]]
+                        for i, arm in enumerate(order)]).T  # [2, arms]
+        ax.barh(y, v, xerr=err, color=["black" if arm == "default" else "tab:blue" for arm in order],
+                alpha=0.8, capsize=2)
+        ax.axvline(TRAIN_BAR[t], color="tab:red", ls="--", lw=1.5, label="train bar")
+        ax.set_title(t.replace("_", " "))
+        ax.set_xlim(0, 1000)
+        ax.set_xlabel("IQM return [95 % CI]")
+        ax.grid(axis="x", alpha=0.3)
+    means = [rows[arm]["iqm"].mean() for arm in order]
+    axes[4].barh(y, means, color="tab:gray")
+    axes[4].axvline(float(np.mean(list(TRAIN_BAR.values()))), color="tab:red", ls="--", lw=1.5)
+    axes[4].set_title("mean of the four")
+    axes[4].set_xlim(0, 1000)
+    axes[4].set_xlabel("IQM return")
+    axes[4].grid(axis="x", alpha=0.3)
+    axes[0].set_yticks(y, names, fontsize=9)
+    update = int(summary["update"].max())
+    fig.suptitle(f"FB lever screen at {update // 1000}k updates, train context: 10 episodes per seed, "
+                 "seeds pooled; each arm at its best way of acting; dashed: the train bar")
+    fig.tight_layout()
+    for ext in ("png", "pdf"):
+        fig.savefig(stem.with_suffix(f".{ext}"), dpi=130)
     plt.close(fig)
 
 

@@ -772,6 +772,23 @@ def test_screen_lever_effects_take_each_arms_best_action_against_the_default_act
     assert S.lever_effects(pd.DataFrame([r for r in rows if r["arm"] != "default"])).empty  # no baseline
 
 
+def test_screen_bar_figure_shows_each_arm_at_its_best_action(tmp_path):
+    import pandas as pd
+
+    from cfb_lib import envs
+
+    S = _fb_screen()
+    rows = [{"arm": arm, "update": 150_000, "action": action, "task": t, "n_seeds": 3, "iqm": v,
+             "ci_low": v - 10, "ci_high": v + 10}
+            for arm, action, vals in (("k2", "actor", (400, 300, 200, 100)), ("k2", "average", (600, 400, 400, 0)),
+                                      ("z200", "greedy", (0, 0, 0, 0)))
+            for t, v in zip(envs.TASKS, vals)]
+    summary = pd.DataFrame(rows)
+    assert S.best_actions(summary) == {"k2": "average", "z200": "greedy"}  # mean 350 beats 250
+    S.plot_bars(summary, tmp_path / "bars")
+    assert (tmp_path / "bars.png").stat().st_size > 10_000 and (tmp_path / "bars.pdf").exists()
+
+
 def test_fourier_features_are_what_every_network_sees_and_survive_the_model_file(tmp_path):
     arch = FBArch(**{**TINY_ARCH, "fourier_freqs": (1.25, 5.0)})
     assert arch.input_dim == 4 + 4 * 2
