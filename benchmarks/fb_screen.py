@@ -81,6 +81,8 @@ between evaluations (paired with a learning-rate decay), and k = 2 sits between 
 near task is still lost as the far ones are gained, so the rank of F·B (z_dim) and the training z's goal share are tried there,
 and for its late jumps a decaying learning rate and the paper's batch (a less noisy FB loss, at 2.7x the cost per update);
 other pairs are named with --set"""
+ACTION_NAMES = {"actor": "actor", "average": "averaged actor", "greedy": "critic-greedy"}
+"""each way of acting that a run is evaluated with, and its name in figures"""
 SCREEN_FB = {"num_steps": 60_000, "eval_every": 10_000, "checkpoint_every": 5_000, "snapshot_every": 30_000,
              "actor_ema": 0.001, "device": "cpu"}
 """what every screening run shares: 60k updates, evaluations every 10k, an averaged actor (~1k-update window)"""
@@ -415,7 +417,7 @@ def plot_curves(P: dict) -> None:
         info = common.read_json(path.with_suffix(".json"))
         curves.setdefault(info["arm"], []).append(c.dropna(subset=["actor_reach_top_left"]))
         repeat[info["arm"]] = arm_sections(P, info.get("sets", []))[0].get("action_repeat", 1) > 1
-    actions = (("actor", "actor"), ("average", "averaged actor"), ("greedy", "critic-greedy"))
+    actions = tuple(ACTION_NAMES.items())
     fig, axes = plt.subplots(len(actions), 4, figsize=(16, 9.5), sharex=True, sharey=True)
     tab20 = plt.get_cmap("tab20").colors
     colors = tab20[::2] + tab20[1::2]  # ten strong colours, then their light twins: no two arms share one
@@ -467,28 +469,24 @@ def plot_bars(summary: pd.DataFrame, stem: Path) -> None:
     rows = {arm: s[(s["arm"] == arm) & (s["action"] == a)].set_index("task").loc[list(envs.TASKS)]
             for arm, a in best.items()}
     order = sorted(rows, key=lambda arm: rows[arm]["iqm"].mean())  # bottom to top: best arm on top
-    names = [f"{arm} ({best[arm].replace('average', 'averaged actor').replace('greedy', 'critic-greedy')}, "
+    names = [f"{arm} ({ACTION_NAMES[best[arm]]}, "
              f"{(n := int(rows[arm]['n_seeds'].max()))} seed{'s' if n > 1 else ''})" for arm in order]
     y = np.arange(len(order))
     fig, axes = plt.subplots(1, 5, figsize=(17, 0.42 * len(order) + 1.9), sharey=True)
-    for ax, t in zip(axes, envs.TASKS):
-        v = np.array([rows[arm].loc[t, "iqm"] for arm in order])
-        err = np.array([[v[i] - rows[arm].loc[t, "ci_low"], rows[arm].loc[t, "ci_high"] - v[i]]
-                        for i, arm in enumerate(order)]).T  # [2, arms]
-        ax.barh(y, v, xerr=err, color=["black" if arm == "default" else "tab:blue" for arm in order],
-                alpha=0.8, capsize=2)
-        ax.axvline(TRAIN_BAR[t], color="tab:red", ls="--", lw=1.5, label="train bar")
-        ax.set_title(t.replace("_", " "))
+    for ax, t in zip(axes, (*envs.TASKS, None)):  # the four tasks, then their mean (no CI)
+        if t is None:
+            v, err, bar = np.array([rows[arm]["iqm"].mean() for arm in order]), None, np.mean(list(TRAIN_BAR.values()))
+        else:
+            v, bar = np.array([rows[arm].loc[t, "iqm"] for arm in order]), TRAIN_BAR[t]
+            err = np.array([[v[i] - rows[arm].loc[t, "ci_low"], rows[arm].loc[t, "ci_high"] - v[i]]
+                            for i, arm in enumerate(order)]).T  # [2, arms]
+        ax.barh(y, v, xerr=err, alpha=0.8, capsize=2,
+                color=["black" if arm == "default" else "tab:gray" if t is None else "tab:blue" for arm in order])
+        ax.axvline(bar, color="tab:red", ls="--", lw=1.5)
+        ax.set_title("mean of the four" if t is None else t.replace("_", " "))
         ax.set_xlim(0, 1000)
-        ax.set_xlabel("IQM return [95 % CI]")
+        ax.set_xlabel("IQM return" if t is None else "IQM return [95 % CI]")
         ax.grid(axis="x", alpha=0.3)
-    means = [rows[arm]["iqm"].mean() for arm in order]
-    axes[4].barh(y, means, color="tab:gray")
-    axes[4].axvline(float(np.mean(list(TRAIN_BAR.values()))), color="tab:red", ls="--", lw=1.5)
-    axes[4].set_title("mean of the four")
-    axes[4].set_xlim(0, 1000)
-    axes[4].set_xlabel("IQM return")
-    axes[4].grid(axis="x", alpha=0.3)
     axes[0].set_yticks(y, names, fontsize=9)
     update = int(summary["update"].max())
     fig.suptitle(f"FB lever screen at {update // 1000}k updates, train context: 10 episodes per seed, "
