@@ -45,6 +45,7 @@ stages:
         - cfb_lib/config.py
         - cfb_lib/data.py
         - cfb_lib/envs.py
+        - cfb_lib/long_run.py
         - cfb_lib/rnd.py
         - data/exorl
       params:
@@ -52,6 +53,9 @@ stages:
         - contexts.${key}
         - env.action_repeat
         - data.train_steps
+        - data.train_run_steps
+        - data.train_sample_seed
+        - data.chunk_steps
         - data.test_steps
         - data.n_envs
         - data.stagger

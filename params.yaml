@@ -27,7 +27,10 @@ env:
   action_repeat: 1       # physics steps each decision is held, rewards summed (1: the paper's; docs/fb_study.md lever screen)
 
 data:
-  train_steps: 1000000   # transitions in the train context
+  train_steps: 1000000   # transitions in the train dataset
+  train_run_steps: null  # physics steps of the RND run it is a uniform sub-sample of (paper: 10M, ExORL's; null: the first train_steps of a run)
+  train_sample_seed: 42  # seed of that sub-sample (and of ExORL's buffer under exorl_dir; the authors' loader: 42)
+  chunk_steps: 1000000   # physics steps per chunk of a long run: statistics in metrics/, a checkpoint
   test_steps: 400000     # transitions in each test context
   n_envs: 32             # environments stepped side by side
   stagger: true          # their episodes start at evenly spread phases (false: lock-step)

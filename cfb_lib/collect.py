@@ -17,7 +17,7 @@ import os
 import time
 from pathlib import Path
 
-from cfb_lib import common, config, data as data_lib, envs
+from cfb_lib import common, config, data as data_lib, envs, long_run
 
 DATA_DIR, CACHE_DIR, METRICS_DIR = "data/datasets", "data/cache", "metrics/collect"
 
@@ -34,17 +34,25 @@ def run(name: str, params_path: str | os.PathLike = "params.yaml", root: str | o
     action_repeat = envs.check_action_repeat(params.get("env", {}).get("action_repeat", 1))  # decisions held k steps
     steps = cfg.train_steps if ctx.name == "train" else cfg.test_steps
     exorl = ctx.name == "train" and cfg.exorl_dir
-    jobs = [] if exorl else [(ctx, steps, None)]
+    long = ctx.name == "train" and not exorl and cfg.train_run_steps is not None  # a sub-sample of a long run
+    jobs = [] if exorl or long else [(ctx, steps, None)]
     if cfg.random_baseline_steps != 0:  # same budget as the context's own collection unless set
         jobs.append((ctx, steps if cfg.random_baseline_steps < 0 else cfg.random_baseline_steps, "random"))
     t0 = time.perf_counter()
     collected = data_lib.collect_many(jobs, cfg, root / CACHE_DIR, progress=progress,  # side by side (data.workers)
                                       action_repeat=action_repeat)
     wall = time.perf_counter() - t0
-    if exorl:
+    if exorl:  # the paper's train data: a uniform sub-sample of the buffer (the authors' loader)
         t1 = time.perf_counter()
         ds = data_lib.load_exorl(root / cfg.exorl_dir)
+        if len(ds) > cfg.train_steps:
+            ds = data_lib.subsample(ds, cfg.train_steps, cfg.train_sample_seed)
         ds.timing = {"seconds": round(time.perf_counter() - t1, 2), **common.machine_info()}
+    elif long:  # resumable: an interrupted stage continues from the run's last chunk checkpoint
+        run_dir = root / CACHE_DIR / f"train_run-{common.config_hash(long_run.run_key(ctx, cfg, action_repeat))}"
+        ds, run_metrics = long_run.run(run_dir, ctx, cfg.train_run_steps, cfg.train_steps, cfg, action_repeat,
+                                       cfg.train_sample_seed, cfg.chunk_steps, progress)
+        long_run.finish(ds, run_metrics, run_dir, None)  # the run's chunk statistics go into this stage's metrics
     else:
         ds = collected[0]
     baseline = collected[-1] if cfg.random_baseline_steps != 0 else None
@@ -58,6 +66,8 @@ def run(name: str, params_path: str | os.PathLike = "params.yaml", root: str | o
         "context": ctx.name,
         "source": "exorl" if exorl else cfg.agent,
         "transitions": len(ds),
+        "subsample_of": ds.meta.get("subsample_of"),  # the run (or ExORL buffer) it was drawn from; None: all of it
+        "subsample_seed": ds.meta.get("subsample_seed"),
         "inference_size": len(inference),
         "collection_seconds": round(float(ds.timing.get("seconds", float("nan"))), 1),
         "collection_timing": ds.timing,  # seconds, CPU, threads of the collection (from the cache: when made)
@@ -67,6 +77,8 @@ def run(name: str, params_path: str | os.PathLike = "params.yaml", root: str | o
         "code_version": data_lib.code_version(),  # of this run (the collection's own is in its timing when cached)
         "machine": {**common.machine_info(), "workers": cfg.workers},  # of this process
     }
+    if long:
+        metrics["run"] = run_metrics
     common.write_json(root / METRICS_DIR / f"{ctx.name}.json", metrics)
     return metrics
 

@@ -42,8 +42,16 @@ SCHEMA = {
 class DataConfig:
     """The `data` stage: which datasets to collect, with which agent and budget."""
 
-    train_steps: int = 5_000_000
-    """transitions collected in the train context (ExORL's RND buffer has 10M; the paper's test sets 5M)"""
+    train_steps: int = 1_000_000
+    """transitions in the train dataset (the paper's 1M; with `train_run_steps` or `exorl_dir` a uniform
+    sub-sample of that run, else the first ones of a run)"""
+    train_run_steps: int | None = None
+    """physics steps of the train-context RND run the train dataset is sub-sampled from (ExORL's 10M;
+    null: a run of just `train_steps` transitions, all kept; `cfb_lib.long_run`)"""
+    train_sample_seed: int = 42
+    """seed of the uniform sub-sample without replacement of a long run or ExORL's buffer (the authors' loader: 42)"""
+    chunk_steps: int = 1_000_000
+    """physics steps per chunk of a long run: its statistics (metrics) and checkpoints"""
     test_steps: int = 5_000_000
     """transitions collected in each test context (paper: an RND agent run for 5M steps)"""
     n_envs: int = 16
@@ -76,7 +84,9 @@ class DataConfig:
     """torch device of the RND agent: auto, cpu or cuda"""
 
     def __post_init__(self) -> None:
-        for name in ("train_steps", "test_steps", "n_envs", "inference_size", "workers"):
+        if self.train_run_steps is not None and self.train_run_steps <= 0:
+            raise ValueError(f"data.train_run_steps must be positive or null, got {self.train_run_steps}")
+        for name in ("train_steps", "test_steps", "n_envs", "inference_size", "workers", "chunk_steps"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"data.{name} must be positive, got {getattr(self, name)}")
         if self.agent not in ("rnd", "random"):
@@ -285,8 +295,12 @@ def dense_coverage(ds_or_xy: Dataset | np.ndarray, context: envs.Context, cell: 
                    min_visits: int = 5) -> float:
     """Fraction of the reachable cells visited at least `min_visits` times (a dataset, not a path, covers them)."""
     xy = ds_or_xy.next_observation[:, :2] if isinstance(ds_or_xy, Dataset) else np.asarray(ds_or_xy)
+    return dense_coverage_of(_binned_sums(xy, 0.0, cell)[1], context, cell, min_visits)
+
+
+def dense_coverage_of(counts: np.ndarray, context: envs.Context, cell: float = 0.02, min_visits: int = 5) -> float:
+    """`dense_coverage` from per-cell visit counts [ny, nx] on `envs.grid_centers(cell)` (`occupancy`)."""
     reach = envs.reachable_mask(context, cell)
-    counts = _binned_sums(xy, 0.0, cell)[1]
     return float(((counts >= min_visits) & reach).sum() / reach.sum())
 
 
@@ -327,87 +341,159 @@ def episode_offsets(n_envs: int, stagger: bool, episode: int = envs.EPISODE_STEP
     return (np.arange(n_envs) * episode) // n_envs if stagger else np.zeros(n_envs, dtype=np.int64)
 
 
+class Collector:
+    """The reward-free collection loop as a state machine: one `advance` is one vector step.
+
+    `n_envs` environments step side by side with one batched actor forward; each runs `episodes_per_env`
+    episodes back to back, env i starting `episode_offsets(n_envs, stagger)[i]` steps late. As in URLB, an
+    episode enters the replay only once it is finished (`advance` hands it to the caller, in order of
+    completion), and the agent (RND) learns online with one update per `rnd_cfg.update_every`
+    transitions taken. The replay is a ring of the latest `rnd_cfg.replay_size` transitions (rounded up
+    to whole episodes), so a run of any length holds at most that many; rows are addressed by their
+    index in the whole run, which is what `_sample_nstep` draws. `state_dict` / `load_state_dict` make a
+    run resumable bit for bit (`cfb_lib.long_run`).
+    """
+
+    KEYS = ("observation", "action", "next_observation")
+
+    def __init__(self, context: str | envs.Context, episodes_per_env: int, n_envs: int = 16, seed: int = 0,
+                 agent: str = "rnd", rnd_cfg: RNDConfig | None = None, device: str = "auto",
+                 stagger: bool = True, starts: str = "spawn", action_repeat: int = 1):
+        self.ctx = envs.get_context(context)
+        self.rnd_cfg = rnd_cfg = rnd_cfg or RNDConfig()
+        self.dev = dev = common.get_device(device)
+        self.T = T = envs.decisions_per_episode(action_repeat)
+        self.per_env, self.n_envs = episodes_per_env, n_envs
+        self.total = episodes_per_env * n_envs * T  # transitions of the whole run
+        cap = min(self.total, -(-rnd_cfg.replay_size // T) * T)  # whole episodes, so none wraps the ring
+        self.ring = {k: np.zeros((cap, *SCHEMA[k][0]), SCHEMA[k][1]) for k in self.KEYS}
+        self.ep = {k: np.zeros((n_envs, T, *SCHEMA[k][0]), SCHEMA[k][1]) for k in self.KEYS}
+        self.rng = np.random.default_rng(seed)
+        self.venv = envs.VectorEnv(self.ctx, self.ctx.task or envs.TASKS[0], n=n_envs, seed=seed * 100_003,
+                                   starts=starts, action_repeat=action_repeat)
+        self.learner = RNDAgent(rnd_cfg, OBS_DIM, ACTION_DIM, dev, seed) if agent == "rnd" else None
+        self.gen = torch.Generator().manual_seed(seed)
+        self.disc = torch.full((rnd_cfg.batch_size, 1), (rnd_cfg.discount ** rnd_cfg.nstep), device=dev)
+        self.offsets = episode_offsets(n_envs, stagger, T)
+        self.n_steps = int(self.offsets[-1]) + episodes_per_env * T  # vector steps of the whole run
+        self.obs = np.zeros((n_envs, OBS_DIM), np.float32)
+        self.step = self.taken = self.filled = self.done_eps = self.updates = 0
+        self.debt = 0.0
+        self.last_metrics: dict = {}
+
+    @property
+    def finished(self) -> bool:
+        return self.step >= self.n_steps
+
+    def advance(self) -> list[tuple[int, dict[str, np.ndarray]]]:
+        """One vector step (and the updates it pays for): the episodes it finished, as (episode index in the
+        run, {key: [T, ...] arrays}), in order of completion; their first row is run row `index * T`."""
+        cfg, T, rel = self.rnd_cfg, self.T, self.step - self.offsets  # rel [n_envs]: steps since first reset
+        active = np.flatnonzero((rel >= 0) & (rel < self.per_env * T))
+        t = rel[active] % T  # [k] step within the episode
+        starting = active[t == 0]
+        if len(starting):
+            self.obs[starting] = self.venv.reset_some(starting)
+        if self.learner is None or self.taken < cfg.seed_steps:
+            action = torch.rand((self.n_envs, ACTION_DIM), generator=self.gen).numpy() * 2 - 1
+        else:
+            action = self.learner.act(torch.as_tensor(self.obs, device=self.dev)).cpu().numpy()
+        next_obs = self.venv.step_some(active, action[active])
+        self.ep["observation"][active, t], self.ep["action"][active, t] = self.obs[active], action[active]
+        self.ep["next_observation"][active, t] = next_obs
+        self.obs[active] = next_obs
+        self.taken += len(active)
+        finished = []
+        for i in active[t == T - 1]:  # finished episodes enter the replay, in order of completion
+            sl = slice(self.filled % len(self.ring["observation"]), None)
+            for k, v in self.ep.items():
+                self.ring[k][sl][:T] = v[i]
+            finished.append((self.done_eps, {k: v[i].copy() for k, v in self.ep.items()}))
+            self.filled, self.done_eps = self.filled + T, self.done_eps + 1
+        # learn once the random seed steps are taken and a finished episode is in the replay
+        if self.learner is not None and self.taken >= cfg.seed_steps and self.filled:
+            self.debt += len(active) / cfg.update_every
+            cap = len(self.ring["observation"])
+            while self.debt >= 1:
+                self.debt -= 1
+                idx = _sample_nstep(self.rng, max(0, self.filled - cfg.replay_size), self.filled, cfg.nstep,
+                                    cfg.batch_size, T)  # run rows
+                batch = [torch.as_tensor(a, device=self.dev) for a in
+                         (self.ring["observation"][idx % cap], self.ring["action"][idx % cap],
+                          self.ring["next_observation"][(idx + cfg.nstep - 1) % cap])]
+                self.last_metrics = self.learner.update(*batch, self.disc)
+                self.updates += 1
+        self.step += 1
+        return finished
+
+    def state_dict(self) -> dict:
+        """The whole loop state (agent, replay ring, open episodes, environments, every generator)."""
+        return {"step": self.step, "taken": self.taken, "filled": self.filled, "done_eps": self.done_eps,
+                "updates": self.updates, "debt": self.debt,
+                "ring": {k: torch.from_numpy(v.copy()) for k, v in self.ring.items()},
+                "ep": {k: torch.from_numpy(v.copy()) for k, v in self.ep.items()},
+                "obs": torch.from_numpy(self.obs.copy()), "rng": self.rng.bit_generator.state,
+                "gen": self.gen.get_state(), "envs": self.venv.state_dict(),
+                "agent": self.learner.state_dict() if self.learner is not None else None}
+
+    def load_state_dict(self, state: dict) -> None:
+        for k in ("step", "taken", "filled", "done_eps", "updates"):
+            setattr(self, k, int(state[k]))
+        self.debt = float(state["debt"])
+        for k in self.KEYS:
+            self.ring[k][...] = state["ring"][k].numpy()
+            self.ep[k][...] = state["ep"][k].numpy()
+        self.obs[...] = state["obs"].numpy()
+        self.rng.bit_generator.state = state["rng"]
+        self.gen.set_state(state["gen"])
+        self.venv.load_state_dict(state["envs"])
+        if self.learner is not None:
+            self.learner.load_state_dict(state["agent"])
+
+    def meta(self, agent: str, seed: int, stagger: bool, starts: str, action_repeat: int, steps: int) -> dict:
+        """The dataset metadata of this run (keys that are not the default recorded only where set)."""
+        ctx = self.ctx
+        meta = {"context": ctx.name, "obstacles": [dataclasses.asdict(b) for b in ctx.obstacles], "seed": seed,
+                "agent": agent, "rnd": dataclasses.asdict(self.rnd_cfg) if self.learner else None, "steps": steps,
+                "n_envs": self.n_envs, "stagger": stagger, "updates": self.updates}
+        if ctx.spawn is not None:  # recorded only where set, so the files of contexts without one keep their bytes
+            meta["spawn"] = [list(c) for c in ctx.spawn]
+        if starts != "spawn":  # recorded only when not the default, so spawn-start files keep their bytes
+            meta["starts"] = starts
+        if action_repeat != 1:  # likewise
+            meta["action_repeat"] = action_repeat
+        return meta
+
+
 def collect(context: str | envs.Context, steps: int, n_envs: int = 16, seed: int = 0, agent: str = "rnd",
             rnd_cfg: RNDConfig | None = None, device: str = "auto", progress: bool = True,
             stagger: bool = True, starts: str = "spawn", action_repeat: int = 1) -> Dataset:
-    """Reward-free collection of >= `steps` transitions (whole 1000-step episodes) in `context`.
+    """Reward-free collection of >= `steps` transitions (whole 1000-step episodes) in `context`: every
+    transition of a `Collector` run, in order of completion.
 
-    `n_envs` environments step side by side with one batched actor forward; each runs the same number of
-    episodes back to back, env i starting `episode_offsets(n_envs, stagger)[i]` steps late. As in URLB, an
-    episode enters the replay (and the dataset, in order of completion) only once it is finished, and the
-    agent (RND) learns online with one update per `rnd_cfg.update_every` transitions taken. With
-    n_envs = 1 this is URLB's single-environment loop. Episodes start in the spawn square or, with
+    With n_envs = 1 this is URLB's single-environment loop. Episodes start in the spawn square or, with
     `starts="free"`, anywhere in the context's reachable free space (`envs.STARTS`). With `action_repeat`
     k > 1 the agent decides every k physics steps (`envs.VectorEnv`): a transition is one decision, an
     episode 1000 / k of them, and `steps` counts decisions.
     """
-    ctx = envs.get_context(context)
-    rnd_cfg = rnd_cfg or RNDConfig()
-    dev = common.get_device(device)
     T = envs.decisions_per_episode(action_repeat)
-    per_env = -(-steps // (n_envs * T))  # episodes per environment
-    total = per_env * n_envs * T
-    buf = {k: np.zeros((total, *shape), dtype) for k, (shape, dtype) in SCHEMA.items()}
-    ep = {k: np.zeros((n_envs, T, *shape), dtype) for k, (shape, dtype) in SCHEMA.items() if k not in ("episode", "step")}
-    rng = np.random.default_rng(seed)
-    venv = envs.VectorEnv(ctx, ctx.task or envs.TASKS[0], n=n_envs, seed=seed * 100_003, starts=starts,
-                          action_repeat=action_repeat)
-    learner = RNDAgent(rnd_cfg, OBS_DIM, ACTION_DIM, dev, seed) if agent == "rnd" else None
-    gen = torch.Generator().manual_seed(seed)
-    disc = torch.full((rnd_cfg.batch_size, 1), (rnd_cfg.discount ** rnd_cfg.nstep), device=dev)
-    offsets = episode_offsets(n_envs, stagger, T)
-    obs = np.zeros((n_envs, OBS_DIM), np.float32)
-    taken, filled, done_eps, debt, updates, t0 = 0, 0, 0, 0.0, 0, time.perf_counter()
-    bar = tqdm(total=total, desc=f"collect {ctx.name} ({agent})", unit="tr", disable=not progress, mininterval=2)
-    last_metrics: dict = {}
-    for step in range(int(offsets[-1]) + per_env * T):
-        rel = step - offsets  # [n_envs] steps since each env's first reset
-        active = np.flatnonzero((rel >= 0) & (rel < per_env * T))
-        t = rel[active] % T  # [k] step within the episode
-        starting = active[t == 0]
-        if len(starting):
-            obs[starting] = venv.reset_some(starting)
-        if learner is None or taken < rnd_cfg.seed_steps:
-            action = torch.rand((n_envs, ACTION_DIM), generator=gen).numpy() * 2 - 1
-        else:
-            action = learner.act(torch.as_tensor(obs, device=dev)).cpu().numpy()
-        next_obs = venv.step_some(active, action[active])
-        ep["observation"][active, t], ep["action"][active, t] = obs[active], action[active]
-        ep["next_observation"][active, t] = next_obs
-        obs[active] = next_obs
-        taken += len(active)
-        for i in active[t == T - 1]:  # finished episodes enter the replay, in order of completion
-            sl = slice(filled, filled + T)
-            for k, v in ep.items():
-                buf[k][sl] = v[i]
-            buf["episode"][sl], buf["step"][sl] = done_eps, np.arange(T)
-            filled, done_eps = filled + T, done_eps + 1
+    run = Collector(context, -(-steps // (n_envs * T)), n_envs, seed, agent, rnd_cfg, device, stagger, starts,
+                    action_repeat)
+    buf = {k: np.zeros((run.total, *shape), dtype) for k, (shape, dtype) in SCHEMA.items()}
+    t0 = time.perf_counter()
+    bar = tqdm(total=run.total, desc=f"collect {run.ctx.name} ({agent})", unit="tr", disable=not progress,
+               mininterval=2)
+    while not run.finished:
+        for e, arrays in run.advance():
+            sl = slice(e * T, (e + 1) * T)
+            for k, v in arrays.items():
+                buf[k][sl] = v
+            buf["episode"][sl], buf["step"][sl] = e, np.arange(T)
             bar.update(T)
-        # learn once the random seed steps are taken and a finished episode is in the replay
-        if learner is not None and taken >= rnd_cfg.seed_steps and filled:
-            debt += len(active) / rnd_cfg.update_every
-            while debt >= 1:
-                debt -= 1
-                idx = _sample_nstep(rng, max(0, filled - rnd_cfg.replay_size), filled, rnd_cfg.nstep,
-                                    rnd_cfg.batch_size, T)
-                batch = [torch.as_tensor(a, device=dev) for a in
-                         (buf["observation"][idx], buf["action"][idx],
-                          buf["next_observation"][idx + rnd_cfg.nstep - 1])]
-                last_metrics = learner.update(*batch, disc)
-                updates += 1
-        if step % 500 == 499 and last_metrics:
-            bar.set_postfix({k: f"{float(v):.3g}" for k, v in last_metrics.items()}, refresh=False)
+        if run.step % 500 == 0 and run.last_metrics:
+            bar.set_postfix({k: f"{float(v):.3g}" for k, v in run.last_metrics.items()}, refresh=False)
     bar.close()
-    meta = {"context": ctx.name, "obstacles": [dataclasses.asdict(b) for b in ctx.obstacles], "seed": seed,
-            "agent": agent, "rnd": dataclasses.asdict(rnd_cfg) if learner else None, "steps": total,
-            "n_envs": n_envs, "stagger": stagger, "updates": updates}
-    if ctx.spawn is not None:  # recorded only where set, so the files of contexts without one keep their bytes
-        meta["spawn"] = [list(c) for c in ctx.spawn]
-    if starts != "spawn":  # recorded only when not the default, so spawn-start files keep their bytes
-        meta["starts"] = starts
-    if action_repeat != 1:  # likewise
-        meta["action_repeat"] = action_repeat
-    ds = Dataset(**buf, meta=meta)
+    ds = Dataset(**buf, meta=run.meta(agent, seed, stagger, starts, action_repeat, run.total))
     ds.timing = {"seconds": round(time.perf_counter() - t0, 2), "code_version": code_version(), **common.machine_info()}
     return ds
 

@@ -16,6 +16,7 @@ from typing import Iterable, Sequence
 
 os.environ.setdefault("MUJOCO_GL", "disable")  # no rendering needed; avoids a GLFW probe on headless machines
 
+import mujoco as mujoco_lib  # noqa: E402
 import numpy as np  # noqa: E402
 from dm_control import mujoco  # noqa: E402
 from dm_control.rl import control  # noqa: E402
@@ -422,6 +423,10 @@ def make(context: str | Context = "train", task: str = "reach_top_left", seed: i
     )
 
 
+_INTEGRATION = mujoco_lib.mjtState.mjSTATE_INTEGRATION
+"""MuJoCo's state signature of everything `mj_step` reads (what `VectorEnv.state_dict` saves)"""
+
+
 class VectorEnv:
     """N maze environments stepped side by side (same context and task, seeds seed, seed+1, ...).
 
@@ -490,6 +495,33 @@ class VectorEnv:
             for _ in range(self.action_repeat):
                 self.envs[i].physics.step()
         return self._obs_of(idx)
+
+    def state_dict(self) -> list[dict]:
+        """Per environment: MuJoCo's whole integration state (positions, velocities, controls, solver warm
+        start, time) and the task's spawn generator, so that a restored VectorEnv steps bit for bit on."""
+        import torch  # the state travels in a torch checkpoint (weights_only)
+
+        out = []
+        for e in self.envs:
+            m, d = e.physics.model.ptr, e.physics.data.ptr
+            phys = np.empty(mujoco_lib.mj_stateSize(m, _INTEGRATION))
+            mujoco_lib.mj_getState(m, d, phys, _INTEGRATION)
+            rs = e.task.random.get_state(legacy=False)
+            out.append({"physics": torch.from_numpy(phys), "key": torch.from_numpy(rs["state"]["key"].astype(np.int64)),
+                        "pos": int(rs["state"]["pos"]), "has_gauss": int(rs["has_gauss"]), "gauss": float(rs["gauss"])})
+        return out
+
+    def load_state_dict(self, states: list[dict]) -> None:
+        if len(states) != len(self.envs):
+            raise ValueError(f"state of {len(states)} environments for a VectorEnv of {len(self.envs)}")
+        for e, st in zip(self.envs, states):
+            m, d = e.physics.model.ptr, e.physics.data.ptr
+            mujoco_lib.mj_setState(m, d, st["physics"].numpy(), _INTEGRATION)
+            # dm_control's (legacy) `physics.step` runs mj_step2 then mj_step1, so between steps the
+            # position- and velocity-dependent quantities are up to date: recompute them as it would.
+            mujoco_lib.mj_step1(m, d)
+            e.task.random.set_state({"bit_generator": "MT19937", "has_gauss": st["has_gauss"], "gauss": st["gauss"],
+                                     "state": {"key": st["key"].numpy().astype(np.uint32), "pos": st["pos"]}})
 
     def _obs_of(self, idx: Sequence[int]) -> np.ndarray:
         return np.stack([np.concatenate([self.envs[i].physics.data.qpos, self.envs[i].physics.data.qvel])

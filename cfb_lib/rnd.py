@@ -149,6 +149,46 @@ class RunningStd:
         self.mean, self.var, self.count = new_mean, m2 / tot, tot
         return self.var.sqrt()
 
+    def state_dict(self) -> dict:
+        return {"mean": self.mean.clone(), "var": self.var.clone(), "count": self.count}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.mean, self.var = state["mean"].to(self.mean.device), state["var"].to(self.var.device)
+        self.count = float(state["count"])
+
+
+class FusedAdam:
+    """Adam on a fixed list of parameters as one fused kernel call per step, gradients passed in.
+
+    The same arithmetic as `torch.optim.Adam(fused=True)` (bit for bit: tests/test_data.py), without its
+    per-step Python bookkeeping and `.grad` round trip, which at the collector's small widths cost as much
+    as the kernel (docs/exploration.md, the RND update).
+    """
+
+    def __init__(self, params, lr: float, betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8):
+        self.params = list(params)
+        self.lr, self.betas, self.eps = lr, betas, eps
+        self.exp_avg = [torch.zeros_like(p) for p in self.params]
+        self.exp_avg_sq = [torch.zeros_like(p) for p in self.params]
+        self.steps = [torch.zeros((), dtype=torch.float32, device=p.device) for p in self.params]
+
+    @torch.no_grad()
+    def step(self, grads) -> None:
+        """One Adam step with `grads` (one per parameter, in order)."""
+        torch._foreach_add_(self.steps, 1)
+        torch._fused_adam_(self.params, list(grads), self.exp_avg, self.exp_avg_sq, [], self.steps, lr=self.lr,
+                           beta1=self.betas[0], beta2=self.betas[1], weight_decay=0.0, eps=self.eps,
+                           amsgrad=False, maximize=False)
+
+    def state_dict(self) -> dict:
+        return {"exp_avg": [t.clone() for t in self.exp_avg], "exp_avg_sq": [t.clone() for t in self.exp_avg_sq],
+                "steps": [t.clone() for t in self.steps]}
+
+    def load_state_dict(self, state: dict) -> None:
+        for key in ("exp_avg", "exp_avg_sq", "steps"):
+            for dst, src in zip(getattr(self, key), state[key], strict=True):
+                dst.copy_(src)
+
 
 class RNDAgent:
     """RND-driven DDPG: `act` for collection, `update` on a replay batch."""
@@ -162,10 +202,25 @@ class RNDAgent:
         self.critic_target = Critic(obs_dim, action_dim, cfg.hidden).to(device)
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.rnd = RND(obs_dim, cfg.rnd_hidden, cfg.rnd_rep_dim, cfg.obs_clip).to(device)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr, fused=True)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr, fused=True)
-        self.rnd_opt = torch.optim.Adam(self.rnd.predictor.parameters(), lr=cfg.lr, fused=True)
+        self.actor_opt = FusedAdam(self.actor.parameters(), cfg.lr)
+        self.critic_opt = FusedAdam(self.critic.parameters(), cfg.lr)
+        self.rnd_opt = FusedAdam(self.rnd.predictor.parameters(), cfg.lr)
         self.intr_std = RunningStd(device)
+        self._target_params = list(self.critic_target.parameters())
+
+    def state_dict(self) -> dict:
+        """Everything an update and `act` read: networks, optimiser moments, running std, generator."""
+        return {"actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
+                "critic_target": self.critic_target.state_dict(), "rnd": self.rnd.state_dict(),
+                "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
+                "rnd_opt": self.rnd_opt.state_dict(), "intr_std": self.intr_std.state_dict(),
+                "generator": self.gen.get_state()}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore `state_dict()` in place (the agent continues bit for bit)."""
+        for name in ("actor", "critic", "critic_target", "rnd", "actor_opt", "critic_opt", "rnd_opt", "intr_std"):
+            getattr(self, name).load_state_dict(state[name])
+        self.gen.set_state(state["generator"])
 
     def _noisy(self, mean: torch.Tensor, clip: float | None) -> torch.Tensor:
         noise = torch.randn(mean.shape, generator=self.gen, device=mean.device) * self.cfg.stddev
@@ -187,9 +242,7 @@ class RNDAgent:
         # predictor's error on those same observations `obs`, normalised by its running std.
         x, tgt = self.rnd.embed(obs)  # [n, obs_dim], [n, rep_dim]
         rnd_loss = self.rnd.error(x, tgt).mean()
-        self.rnd_opt.zero_grad(set_to_none=True)
-        rnd_loss.backward()
-        self.rnd_opt.step()
+        self.rnd_opt.step(torch.autograd.grad(rnd_loss, self.rnd_opt.params))
         with torch.no_grad():
             err = self.rnd.error(x, tgt)  # [n, 1]
             reward = self.cfg.rnd_scale * err / (self.intr_std.update(err) + 1e-8)
@@ -198,9 +251,7 @@ class RNDAgent:
             target_q = reward + discount * torch.min(tq1, tq2)
         q1, q2 = self.critic(obs, action)
         critic_loss = F.mse_loss(q1, target_q) + F.mse_loss(q2, target_q)
-        self.critic_opt.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        self.critic_opt.step()
+        self.critic_opt.step(torch.autograd.grad(critic_loss, self.critic_opt.params))
         # Actor: maximise min(Q1, Q2) at a noisy (clipped) action; gradient flows through the mean.
         mean = self.actor(obs)
         noise = (torch.randn(mean.shape, generator=self.gen, device=mean.device) * self.cfg.stddev).clamp(
@@ -209,11 +260,8 @@ class RNDAgent:
         a = mean + (a - mean).detach()  # straight-through clamp, as a truncated normal sample
         aq1, aq2 = self.critic(obs, a)
         actor_loss = -torch.min(aq1, aq2).mean()
-        self.actor_opt.zero_grad(set_to_none=True)
-        actor_loss.backward(inputs=list(self.actor.parameters()))  # no wasted critic gradients
-        self.actor_opt.step()
+        self.actor_opt.step(torch.autograd.grad(actor_loss, self.actor_opt.params))  # no critic gradients
         with torch.no_grad():
-            for p, tp in zip(self.critic.parameters(), self.critic_target.parameters()):
-                tp.lerp_(p, self.cfg.critic_tau)
+            torch._foreach_lerp_(self._target_params, self.critic_opt.params, self.cfg.critic_tau)
         return {"rnd_loss": rnd_loss.detach(), "critic_loss": critic_loss.detach(),
                 "actor_loss": actor_loss.detach(), "intr_reward": reward.mean()}

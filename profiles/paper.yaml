@@ -1,6 +1,7 @@
 # Paper profile: the paper's sizes (Tables 2-4, URLB's RND), for a GPU. Overlay on params.yaml.
 data:
-  train_steps: 10000000  # ExORL's RND buffer size (use data.exorl_dir to load the real one)
+  train_steps: 1000000   # the paper's 1M train transitions (Table 2's training dataset size) ...
+  train_run_steps: 10000000  # ... a uniform sub-sample of one 10M-step RND run, as ExORL's buffer (data.exorl_dir loads it)
   test_steps: 5000000    # "an RND agent for 5 million timesteps" (Appendix A.2)
   n_envs: 1              # URLB's single-environment loop
   workers: 1
