@@ -48,7 +48,7 @@ import pandas as pd
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from cfb_lib import cfb, common, config, data, envs, evaluation as ev  # noqa: E402
+from cfb_lib import cfb, common, config, data, envs, evaluation as ev, long_run  # noqa: E402
 from cfb_lib import fb as fb_lib  # noqa: E402
 
 STUDY = ROOT / "data/study/fb_screen"
@@ -74,6 +74,10 @@ ARMS: dict[str, list[str]] = {
     "ar2_z200": ["env.action_repeat=2", "fb.arch.z_dim=200"],  # a larger rank for F·B: z_dim 50 lost most of the near task
     "ar2_lr_decay": ["env.action_repeat=2", "fb.lr_decay_steps=150000"],  # k = 2 with every lr on a cosine to 0.1x by 150k
     "ar2_batch512": ["env.action_repeat=2", "fb.batch_size=512"],  # k = 2 at the paper's batch (the default halves it)
+    # the paper's kind of data: a uniform 1M of one 10M-physics-step RND run (cfb_lib.long_run), at k = 1 and k = 2
+    "run_default": ["data.train_run=k1"],
+    "run_action_repeat2": ["env.action_repeat=2", "data.train_run=k2"],
+    "run_ar2_z200": ["env.action_repeat=2", "fb.arch.z_dim=200", "data.train_run=k2"],
 }
 """the levers of the screen, each alone, and the pairs the first results suggest: k = 4 gains the far targets
 and loses the near one (paired with the actor levers), and past 60k its returns and F's greedy policy jump
@@ -92,18 +96,30 @@ TRAIN_BAR = {"reach_top_left": 850, "reach_top_right": 600, "reach_bottom_left":
 """the train-context reward-z IQM an adopted default must reach (issue's acceptance), per train task"""
 
 
-def dataset_path(action_repeat: int) -> Path:
-    """The train dataset of an arm: the committed one, or this study's collection at another action repeat."""
+def dataset_path(action_repeat: int, train_run: str | None = None) -> Path:
+    """The train dataset of an arm: the committed one, this study's collection at another action repeat, or
+    (`data.train_run=<name>`) the uniform 1M sub-sample of a long RND run (`cfb_lib.long_run`, the paper's kind)."""
+    if train_run is not None:
+        return ROOT / long_run.DATA_DIR / train_run / "train.npz"
     return ROOT / "data/datasets/train.npz" if action_repeat == 1 else STUDY / f"train_ar{action_repeat}.npz"
 
 
+def train_run_of(sets: list[str]) -> str | None:
+    """The long run an arm trains on (`data.train_run=<name>`), None for the first-1M data."""
+    runs = [s.split("=", 1)[1] for s in sets if s.startswith("data.train_run=")]
+    return runs[-1] if runs else None
+
+
 def arm_sections(P: dict, sets: list[str]) -> tuple[dict, dict]:
-    """(env section, fb section) of params.yaml with `section.key=value` settings applied."""
+    """(env section, fb section) of params.yaml with `section.key=value` settings applied (`data.train_run`
+    picks the data, `train_run_of`)."""
     env, fbs = dict(P["env"]), dict(P["fb"])
     for s in sets:
         section, _, rest = s.partition(".")
+        if s.startswith("data.train_run="):
+            continue
         if section not in ("env", "fb") or not rest:
-            raise SystemExit(f"--set {s!r}: settings are env.KEY=VALUE or fb.KEY=VALUE")
+            raise SystemExit(f"--set {s!r}: settings are env.KEY=VALUE, fb.KEY=VALUE or data.train_run=NAME")
         if section == "env":
             env = config.apply_sets(env, [rest], "env")
         else:
@@ -132,12 +148,18 @@ def run_setup(P: dict, arm: str, sets: list[str], seed: int, steps: int):
     env = config.from_dict(ev.EnvConfig, env_s, "env")
     evc = config.from_dict(ev.EvalConfig, P["evaluation"], "evaluation")
     cfg = config.from_dict(fb_lib.FBConfig, {**fb_s, **SCREEN_FB, "num_steps": steps, "seed": seed}, "fb")
-    path = dataset_path(env.action_repeat)
+    run = train_run_of(sets)
+    path = dataset_path(env.action_repeat, run)
     if not path.exists():
-        raise SystemExit(f"{path.relative_to(ROOT)} is missing: run `fb_screen.py collect --action-repeat "
-                         f"{env.action_repeat}`, or `make restore` where the store holds it; docs/runs.md names "
-                         f"the commit whose store holds a dropped one)")
-    return env, evc, cfg, data.load_dataset(path), STUDY / f"{arm}_seed{seed}"
+        how = (f"python -m cfb_lib.long_run {run} --action-repeat {env.action_repeat}" if run else
+               f"fb_screen.py collect --action-repeat {env.action_repeat}")
+        raise SystemExit(f"{path.relative_to(ROOT)} is missing: run `{how}`, or `make restore` where the store "
+                         f"holds it; docs/runs.md names the commit whose store holds a dropped one)")
+    ds = data.load_dataset(path)
+    if ds.meta.get("action_repeat", 1) != env.action_repeat:
+        raise SystemExit(f"{path.relative_to(ROOT)} was collected at action repeat {ds.meta.get('action_repeat', 1)}, "
+                         f"arm {arm} acts at {env.action_repeat}")
+    return env, evc, cfg, ds, STUDY / f"{arm}_seed{seed}"
 
 
 def task_returns(model, zs: dict, env, episodes: int, seed: int) -> dict[str, dict[str, np.ndarray]]:

@@ -693,11 +693,16 @@ def test_screen_arms_change_only_their_lever_and_the_time_scale_arm_has_its_own_
         changed = [f"env.{k}" for k in env if env[k] != P["env"][k]] + \
                   [f"fb.{k}" for k in fbs if fbs[k] != P["fb"][k] and k != "arch"] + \
                   [f"fb.arch.{k}" for k in fbs["arch"] if fbs["arch"][k] != P["fb"]["arch"][k]]
-        assert changed == [s.split("=")[0] for s in sets], arm
+        assert changed == [s.split("=")[0] for s in sets if not s.startswith("data.train_run=")], arm
     env, _ = S.arm_sections(P, S.ARMS["action_repeat4"])
     assert S.dataset_path(env["action_repeat"]).name == "train_ar4.npz"
     assert S.dataset_path(1) == S.ROOT / "data/datasets/train.npz"
-    with pytest.raises(SystemExit, match="env.KEY=VALUE or fb.KEY=VALUE"):
+    # the arms on the paper's kind of data train on a long run's sub-sample at their own time scale
+    run = S.ARMS["run_action_repeat2"]
+    assert S.train_run_of(run) == "k2" and S.arm_sections(P, run)[0]["action_repeat"] == 2
+    assert S.dataset_path(2, S.train_run_of(run)) == S.ROOT / "data/study/train_run/k2/train.npz"
+    assert S.train_run_of(S.ARMS["default"]) is None
+    with pytest.raises(SystemExit, match="env.KEY=VALUE, fb.KEY=VALUE or data.train_run=NAME"):
         S.arm_sections(P, ["td7.lr=1"])
     with pytest.raises(ConfigError, match="actor_evry"):
         S.arm_sections(P, ["fb.actor_evry=2"])
