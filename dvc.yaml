@@ -17,16 +17,17 @@ stages:
       - cfb_lib/data.py
       - cfb_lib/envs.py
       - cfb_lib/evaluation.py
-      - cfb_lib/fb.py
-      - cfb_lib/fb_model.py
-      - cfb_lib/fb_losses.py
+      - cfb_lib/fb/__init__.py
+      - cfb_lib/fb/training.py
+      - cfb_lib/fb/model.py
+      - cfb_lib/fb/losses.py
       - cfb_lib/planner.py
       - cfb_lib/rnd.py
-      - cfb_lib/td7.py
-      - cfb_lib/td7_agent.py
-      - cfb_lib/td7_lap.py
-      - cfb_lib/td7_nets.py
-      - cfb_lib/td7_train.py
+      - cfb_lib/td7/__init__.py
+      - cfb_lib/td7/agent.py
+      - cfb_lib/td7/lap.py
+      - cfb_lib/td7/nets.py
+      - cfb_lib/td7/training.py
     params:
       - params.yaml:
     outs:
@@ -123,9 +124,10 @@ stages:
         - cfb_lib/data.py
         - cfb_lib/envs.py
         - cfb_lib/evaluation.py
-        - cfb_lib/fb.py
-        - cfb_lib/fb_model.py
-        - cfb_lib/fb_losses.py
+        - cfb_lib/fb/__init__.py
+        - cfb_lib/fb/training.py
+        - cfb_lib/fb/model.py
+        - cfb_lib/fb/losses.py
         - cfb_lib/planner.py
         - cfb_lib/plots.py
         - cfb_lib/rnd.py
@@ -169,9 +171,10 @@ stages:
         - cfb_lib/data.py
         - cfb_lib/envs.py
         - cfb_lib/evaluation.py
-        - cfb_lib/fb.py
-        - cfb_lib/fb_model.py
-        - cfb_lib/fb_losses.py
+        - cfb_lib/fb/__init__.py
+        - cfb_lib/fb/training.py
+        - cfb_lib/fb/model.py
+        - cfb_lib/fb/losses.py
         - cfb_lib/planner.py
         - cfb_lib/plots.py
         - cfb_lib/rnd.py
@@ -209,9 +212,10 @@ stages:
       - cfb_lib/data.py
       - cfb_lib/envs.py
       - cfb_lib/evaluation.py
-      - cfb_lib/fb.py
-      - cfb_lib/fb_model.py
-      - cfb_lib/fb_losses.py
+      - cfb_lib/fb/__init__.py
+      - cfb_lib/fb/training.py
+      - cfb_lib/fb/model.py
+      - cfb_lib/fb/losses.py
       - cfb_lib/planner.py
       - cfb_lib/plots.py
       - cfb_lib/rnd.py
@@ -262,11 +266,11 @@ stages:
         - cfb_lib/planner.py
         - cfb_lib/plots.py
         - cfb_lib/rnd.py
-        - cfb_lib/td7.py
-        - cfb_lib/td7_agent.py
-        - cfb_lib/td7_lap.py
-        - cfb_lib/td7_nets.py
-        - cfb_lib/td7_train.py
+        - cfb_lib/td7/__init__.py
+        - cfb_lib/td7/agent.py
+        - cfb_lib/td7/lap.py
+        - cfb_lib/td7/nets.py
+        - cfb_lib/td7/training.py
         - data/datasets
       params:
         - runtime
@@ -310,9 +314,10 @@ stages:
       - cfb_lib/dataset_size.py
       - cfb_lib/envs.py
       - cfb_lib/evaluation.py
-      - cfb_lib/fb.py
-      - cfb_lib/fb_model.py
-      - cfb_lib/fb_losses.py
+      - cfb_lib/fb/__init__.py
+      - cfb_lib/fb/training.py
+      - cfb_lib/fb/model.py
+      - cfb_lib/fb/losses.py
       - cfb_lib/planner.py
       - cfb_lib/plots.py
       - cfb_lib/rnd.py

@@ -65,31 +65,48 @@ LIB_DIR = Path(__file__).resolve().parent
 """The cfb_lib package folder, whose modules `code_digest` reads (a test points it at a scratch copy)."""
 
 
+def _resolve(dotted: str, lib: Path) -> str | None:
+    """The module id ("data", "fb/model", "td7/__init__") of `cfb_lib.<dotted>` in `lib`, None if no such file."""
+    path = dotted.replace(".", "/")
+    if (lib / f"{path}.py").exists():
+        return path
+    if (lib / path / "__init__.py").exists():
+        return f"{path}/__init__"
+    return None
+
+
 def imported_modules(source: str, lib: str | os.PathLike | None = None) -> set[str]:
-    """cfb_lib modules (names of files in `lib`, default `LIB_DIR`) that Python `source` imports anywhere,
-    function-level imports included; `import cfb_lib` counts as "__init__"."""
+    """cfb_lib modules (ids of files in `lib`, default `LIB_DIR`: "data", "fb/model", a package "td7/__init__")
+    that Python `source` imports anywhere, function-level imports included; `import cfb_lib` counts as
+    "__init__". An import of a package's module (`cfb_lib.td7.nets`) names that module only: a package's
+    `__init__` is a facade that re-exports its modules (tests/test_dvc_deps.py), never imported by them."""
     lib = Path(lib or LIB_DIR)
-    found = set()
+    found: set[str | None] = set()
     for node in ast.walk(ast.parse(source)):
         if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module \
                 and node.module.split(".")[0] == "cfb_lib":
-            if node.module == "cfb_lib":  # from cfb_lib import a, b
-                found |= {"__init__", *(a.name for a in node.names)}
-            else:  # from cfb_lib.a import x
-                found |= {"__init__", node.module.split(".")[1]}
+            sub = node.module.partition(".")[2]
+            found.add("__init__")
+            if not sub:  # from cfb_lib import a, b
+                found |= {_resolve(a.name, lib) for a in node.names}
+            else:  # from cfb_lib.a import x (x may be a module of package a)
+                found.add(_resolve(sub, lib))
+                if _resolve(sub, lib) == f"{sub.replace('.', '/')}/__init__":
+                    found |= {m for a in node.names if (m := _resolve(f"{sub}.{a.name}", lib)) and "/" in m
+                              and not m.endswith("/__init__")}
         elif isinstance(node, ast.Import):
             for a in node.names:
-                parts = a.name.split(".")
-                if parts[0] == "cfb_lib":
-                    found |= {"__init__", *parts[1:2]}
-    return {m for m in found if (lib / f"{m}.py").exists()}
+                if a.name.split(".")[0] == "cfb_lib":
+                    found |= {"__init__", _resolve(a.name.partition(".")[2], lib) if "." in a.name else None}
+    return {m for m in found if m is not None}
 
 
 def module_closure(entries: Iterable[str], lib: str | os.PathLike | None = None) -> list[str]:
-    """The cfb_lib modules `entries` (module names) are and import, directly or through each other, sorted.
-    The same modules are each dvc.yaml stage's code dependencies (tests/test_dvc_deps.py)."""
+    """The cfb_lib modules `entries` (module ids, or dotted names: "td7", "fb.model") are and import, directly
+    or through each other, sorted. The same modules are each dvc.yaml stage's code dependencies
+    (`cfb_lib/<id>.py`; tests/test_dvc_deps.py)."""
     lib = Path(lib or LIB_DIR)
-    todo, seen = list(entries), set()
+    todo, seen = [_resolve(e, lib) or e for e in entries], set()
     while todo:
         m = todo.pop()
         if m not in seen:
@@ -101,8 +118,15 @@ def module_closure(entries: Iterable[str], lib: str | os.PathLike | None = None)
     return sorted(seen)
 
 
+def _flat_name(module_id: str) -> str:
+    """The name a module had in the flat layout ("td7/agent" -> "td7_agent", "td7/__init__" -> "td7"), which the
+    digest uses, so that moving a module into a package leaves the digest of unchanged code unchanged."""
+    return module_id.removesuffix("/__init__").replace("/", "_")
+
+
 def _code_only(source: str) -> str:
-    """The AST of `source` without docstrings, as text: comments, docstrings and layout do not count."""
+    """The AST of `source` without docstrings, as text: comments, docstrings and layout do not count, nor
+    whether a cfb_lib module is imported from its package or by its flat name (`_flat_name`)."""
     tree = ast.parse(source)
     for node in ast.walk(tree):
         body = getattr(node, "body", None)
@@ -110,17 +134,19 @@ def _code_only(source: str) -> str:
                 and isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant)
                 and isinstance(body[0].value.value, str)):
             node.body = body[1:] or [ast.Pass()]
+        if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("cfb_lib."):
+            node.module = "cfb_lib." + node.module.removeprefix("cfb_lib.").replace(".", "_")
     return ast.dump(tree, include_attributes=False)
 
 
 def code_digest(entries: Iterable[str], lib: str | os.PathLike | None = None) -> str:
     """Short sha256 of the code of `module_closure(entries)`: part of a cache key, so that a cached result is
-    recomputed once the code that computes it changes. Comments, docstrings and formatting are left out;
-    the versions of installed packages (environment.lock) are not part of it."""
+    recomputed once the code that computes it changes. Comments, docstrings, formatting and the package layout
+    are left out; the versions of installed packages (environment.lock) are not part of it."""
     lib = Path(lib or LIB_DIR)
     h = hashlib.sha256()
-    for m in module_closure(entries, lib):
-        h.update(json.dumps([m, _code_only((lib / f"{m}.py").read_text())]).encode())
+    for m in sorted(module_closure(entries, lib), key=_flat_name):
+        h.update(json.dumps([_flat_name(m), _code_only((lib / f"{m}.py").read_text())]).encode())
     return h.hexdigest()[:16]
 
 

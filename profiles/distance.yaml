@@ -1,4 +1,4 @@
-# Distance family (benchmarks/distance_study.py): reach top left with a free-standing cup, an L of two 2 cm
+# Distance family (benchmarks/cfb/distance_study.py): reach top left with a free-standing cup, an L of two 2 cm
 # thick, 4 cm long arms whose corner points at the target, its outer corner D from the target on the diagonal
 # from the spawn. Every member spawns in the same 4 cm square in the top-left corner, inside the cup's mouth,
 # so the straight route runs into the cup's inner corner at every distance and the ball must go round an arm.

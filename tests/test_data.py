@@ -176,9 +176,8 @@ def test_rnd_intrinsic_reward_is_larger_on_novel_states():
     agent = RNDAgent(TINY, 4, 2, torch.device("cpu"), seed=0)
     seen = torch.randn(256, 4) * 0.05
     for _ in range(300):
-        agent.rnd_opt.zero_grad()
-        agent.rnd(seen).mean().backward()
-        agent.rnd_opt.step()
+        loss = agent.rnd(seen).mean()
+        agent.rnd_opt.step(torch.autograd.grad(loss, agent.rnd_opt.params))
     agent.rnd.eval()
     assert agent.rnd(seen).mean() < agent.rnd(torch.randn(256, 4) * 0.05 + 0.2).mean()
 
@@ -244,7 +243,7 @@ def test_cached_collection_is_recollected_after_a_change_to_the_code_it_runs(tmp
     cfg = data.DataConfig(n_envs=2, seed=0, agent="random")
     ctx = envs.get_context("train")
     assert "from_cache" not in data.collect_cached(ctx, 500, cfg, tmp_path, progress=False).timing
-    scratch_lib.edit("td7_nets", "    return x / x.abs()", "    return 2 * x / x.abs()")
+    scratch_lib.edit("td7/nets", "    return x / x.abs()", "    return 2 * x / x.abs()")
     assert data.collect_cached(ctx, 500, cfg, tmp_path, progress=False).timing["from_cache"]
     scratch_lib.edit("envs", "\ndef ", "\ndef _new_helper():\n    return 1\n\n\ndef ")
     again = data.collect_cached(ctx, 500, cfg, tmp_path, progress=False)

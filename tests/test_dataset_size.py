@@ -76,7 +76,7 @@ def test_cached_point_is_recomputed_after_a_change_to_the_code_it_runs(point_and
     monkeypatch.setattr(dataset_size, "run_point", lambda p, s: calls.append(p) or {"size": p.size, "records": []})
     cache = tmp_path / "cache"
     dataset_size.cached_point(point, settings, cache)
-    scratch_lib.edit("td7_nets", "    return x / x.abs()", "    return 2 * x / x.abs()")
+    scratch_lib.edit("td7/nets", "    return x / x.abs()", "    return 2 * x / x.abs()")
     dataset_size.cached_point(point, settings, cache)
     assert len(calls) == 1
     scratch_lib.edit("classifiers", "\ndef ", "\ndef _new_helper():\n    return 1\n\n\ndef ")

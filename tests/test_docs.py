@@ -79,9 +79,29 @@ def test_docs_index_lists_every_doc():
 
 
 def test_benchmarks_index_names_every_script():
+    """benchmarks/ holds one folder per study (no loose scripts), and its index names every script."""
     index = (ROOT / "benchmarks" / "README.md").read_text()
-    missing = sorted(p.name for p in (ROOT / "benchmarks").glob("*.py") if f"`{p.name}`" not in index)
+    assert not list((ROOT / "benchmarks").glob("*.py")), "a study script belongs in the folder of its study"
+    scripts = sorted(p for p in (ROOT / "benchmarks").glob("*/*") if p.suffix in (".py", ".sh"))
+    missing = sorted(str(p.relative_to(ROOT / "benchmarks")) for p in scripts
+                     if f"`{p.relative_to(ROOT / 'benchmarks')}`" not in index)
     assert not missing, f"benchmarks/README.md does not name {missing}: add a row (question, doc, result files, command)"
+
+
+QUOTED_SCRIPT = re.compile(r"(?:python|sh) (benchmarks/[A-Za-z0-9_./-]+\.(?:py|sh))")
+
+
+def test_quoted_benchmark_commands_name_scripts_that_exist():
+    """Every `python benchmarks/...` or `sh benchmarks/...` command quoted in the README, docs/, the
+    indexes, data/README.md or a docstring of the library or a script runs from the repository root as
+    quoted: its script exists."""
+    texts = [*markdown_files(), ROOT / "data" / "README.md", *sorted((ROOT / "cfb_lib").rglob("*.py")),
+             *sorted((ROOT / "benchmarks").rglob("*.py")), *sorted((ROOT / "benchmarks").rglob("*.sh")),
+             *sorted((ROOT / "notebooks").glob("*.py"))]
+    quoted = {(m.group(1), p.relative_to(ROOT).as_posix()) for p in texts for m in QUOTED_SCRIPT.finditer(p.read_text())}
+    assert len(quoted) > 20  # the check sees the quotes
+    missing = sorted((script, where) for script, where in quoted if not (ROOT / script).exists())
+    assert not missing, f"quoted commands name scripts that do not exist: {missing}"
 
 
 @pytest.mark.slow

@@ -25,8 +25,10 @@ def test_closure_follows_function_level_imports():
 def test_cfb_lib_has_no_import_cycle():
     """Every module's imports (function-level ones included) form a graph without cycles, so each module
     can be read and tested on top of the ones below it."""
-    graph = {p.stem: common.imported_modules(p.read_text()) - {"__init__", p.stem} for p in LIB.glob("*.py")
-             if p.stem != "__init__"}
+    ids = {p.relative_to(LIB).with_suffix("").as_posix(): p for p in LIB.rglob("*.py") if p.name != "__init__.py"
+           or p.parent != LIB}
+    graph = {m: common.imported_modules(p.read_text()) - {"__init__", m} for m, p in ids.items()}
+    assert {"fb/training", "td7/agent", "data"} <= set(graph)
     state: dict[str, str] = {}
 
     def visit(m: str, path: list[str]) -> None:
@@ -64,7 +66,7 @@ def test_code_digest_follows_the_code_a_module_runs(scratch_lib):
     the layout do not."""
     base = common.code_digest(["data"])
     assert base == common.code_digest(["data"], lib=LIB)  # the copy holds the same code
-    scratch_lib.edit("td7_nets", "    return x / x.abs()", "    return 2 * x / x.abs()")  # not imported by data
+    scratch_lib.edit("td7/nets", "    return x / x.abs()", "    return 2 * x / x.abs()")  # not imported by data
     scratch_lib.edit("data", '"""Reward-free exploration', '# a new comment\n"""Reward-free, exploration')
     scratch_lib.edit("rnd", "import dataclasses\n", "import dataclasses\n\n\n")
     assert common.code_digest(["data"]) == base
@@ -108,3 +110,36 @@ def test_record_deps_keeps_outputs_and_clears_a_code_only_change(tmp_path):
     assert "Running stage" not in run(*dvc, "repro", "--allow-missing", "--dry")
     with pytest.raises(subprocess.CalledProcessError):
         run(sys.executable, str(ROOT / "tools" / "dvc_record_deps.py"), "no_such_stage")
+
+
+def test_the_families_are_packages_whose_init_only_hands_names_on():
+    """fb and td7 are packages (no flat fb_*.py / td7_*.py modules); each package's __init__ holds only its
+    docstring, imports and __all__, so its modules never need to import it (`common.imported_modules`), and
+    every name in __all__ is there; no module exceeds 600 lines."""
+    import ast
+    import importlib
+
+    assert not list(LIB.glob("fb_*.py")) and not list(LIB.glob("td7_*.py"))
+    for package in ("fb", "td7"):
+        init = LIB / package / "__init__.py"
+        tree = ast.parse(init.read_text())
+        for node in tree.body[1:]:  # after the docstring
+            is_all = isinstance(node, ast.Assign) and [getattr(t, "id", None) for t in node.targets] == ["__all__"]
+            assert isinstance(node, (ast.Import, ast.ImportFrom)) or is_all, (package, ast.dump(node)[:80])
+        mod = importlib.import_module(f"cfb_lib.{package}")
+        assert all(hasattr(mod, name) for name in mod.__all__), package
+        assert callable(mod.train)  # the training function, not the `training` module
+    for p in LIB.rglob("*.py"):
+        assert len(p.read_text().splitlines()) <= 600, p
+
+
+def test_closure_and_digest_follow_modules_inside_packages(scratch_lib):
+    """A package import reaches its modules; the digest names modules by their flat names, so it does not
+    depend on whether a module is imported as `cfb_lib.td7.nets` or sits in a package at all."""
+    assert {"td7/__init__", "td7/agent", "td7/lap", "td7/nets", "td7/training"} <= set(common.module_closure(["td7"]))
+    assert common.imported_modules("from cfb_lib.td7 import nets") == {"__init__", "td7/__init__", "td7/nets"}
+    assert common.imported_modules("from cfb_lib.fb.model import FBModel") == {"__init__", "fb/model"}
+    assert common.imported_modules("import cfb_lib.td7.lap") == {"__init__", "td7/lap"}
+    base = common.code_digest(["td7"])
+    scratch_lib.edit("td7/nets", "    return x / x.abs()", "    return 2 * x / x.abs()")
+    assert common.code_digest(["td7"]) != base

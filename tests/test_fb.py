@@ -495,10 +495,10 @@ def test_position_only_backward_map_ignores_velocity():
 
 
 def test_benchmark_fused_heads_give_the_same_losses_and_gradients():
-    """The `fused_heads` variant of benchmarks/fb_update.py computes what ForwardMap.forward computes."""
+    """The `fused_heads` variant of benchmarks/fb/fb_update.py computes what ForwardMap.forward computes."""
     import importlib.util
 
-    spec = importlib.util.spec_from_file_location("fb_update", Path(__file__).resolve().parents[1] / "benchmarks/fb_update.py")
+    spec = importlib.util.spec_from_file_location("fb_update", Path(__file__).resolve().parents[1] / "benchmarks/fb/fb_update.py")
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
     cfg = FBConfig(arch=FBArch(preprocessor_hidden_dim=32, preprocessor_output_dim=16, f_hidden_dim=24,
@@ -677,7 +677,7 @@ def test_actor_lever_errors_name_the_setting(kw, msg):
 def _fb_screen():
     import importlib.util
 
-    spec = importlib.util.spec_from_file_location("fb_screen", Path(__file__).resolve().parents[1] / "benchmarks/fb_screen.py")
+    spec = importlib.util.spec_from_file_location("fb_screen", Path(__file__).resolve().parents[1] / "benchmarks/fb/fb_screen.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod

@@ -412,8 +412,8 @@ def test_data_fingerprint_follows_content():
     assert common.data_fingerprint({"x": np.zeros(4, np.float32)}) != common.data_fingerprint({"x": np.zeros(4)})
     # the notebooks and the probes' --stage-run key their runs with stage_run_dir, which folds the data in
     # (tests/test_fb.py and tests/test_td7.py check that other data gets another folder)
-    for path in ("notebooks/02_fb_pretraining.py", "notebooks/05_td7_oracle.py", "benchmarks/fb_probe.py",
-                 "benchmarks/td7_probe.py"):
+    for path in ("notebooks/02_fb_pretraining.py", "notebooks/05_td7_oracle.py", "benchmarks/fb/fb_probe.py",
+                 "benchmarks/td7/td7_probe.py"):
         assert "stage_run_dir(" in (ROOT / path).read_text(), path
 
 

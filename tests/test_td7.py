@@ -11,7 +11,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from cfb_lib import td7, td7_agent
+from cfb_lib import td7
+from cfb_lib.td7 import agent as td7_agent
 from cfb_lib.config import ConfigError, from_dict
 
 
@@ -470,7 +471,8 @@ def test_the_oracle_key_does_not_cover_the_evaluation_code():
     from cfb_lib import common
 
     closure = common.module_closure(td7.TRAINING_CODE)
-    assert "td7" in closure and "evaluation" not in closure and "planner" not in closure
+    assert "td7/__init__" in closure and "td7/training" in closure and "evaluation" not in closure \
+        and "planner" not in closure
 
 
 def assert_same(a, b, where="checkpoint"):
@@ -695,7 +697,7 @@ def test_probe_trains_other_settings_only_outside_the_stage_folders(tmp_path):
     for args, words in ((["--stage-run", "--set", "num_steps=192000"], "--root other than data/checkpoints"),
                         (["--stage-run", "--set", "num_steps=10", "--root", "./data/checkpoints"], "--root other"),
                         (["--root", "elsewhere", "--out", "x.json"], "--root applies only with --stage-run")):
-        p = subprocess.run([sys.executable, str(repo / "benchmarks/td7_probe.py"), *args], cwd=tmp_path, env=env,
+        p = subprocess.run([sys.executable, str(repo / "benchmarks/td7/td7_probe.py"), *args], cwd=tmp_path, env=env,
                            capture_output=True, text=True, timeout=120)
         assert p.returncode == 2 and words in p.stderr, (args, p.stderr)
 
@@ -705,7 +707,7 @@ def _td7_column():
     from pathlib import Path
 
     spec = importlib.util.spec_from_file_location(
-        "td7_column", Path(__file__).resolve().parents[1] / "benchmarks" / "td7_column.py")
+        "td7_column", Path(__file__).resolve().parents[1] / "benchmarks" / "td7" / "td7_column.py")
     col = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(col)
     return col
