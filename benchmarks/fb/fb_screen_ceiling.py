@@ -1,6 +1,6 @@
 """The true-Δr ceiling of lever-screen runs in all three test contexts, at each run's own action repeat.
 
-    python benchmarks/fb/fb_screen_ceiling.py run_default_seed0 run_action_repeat2_seed0    # last snapshot
+    python benchmarks/fb/fb_screen_ceiling.py run_default_seed0 run_action_repeat2_seed0    # last snapshot (or checkpoint)
     python benchmarks/fb/fb_screen_ceiling.py run_default_seed0 --update 60000              # a given one
     python benchmarks/fb/fb_screen_ceiling.py --table                                       # the table only
 
@@ -41,18 +41,32 @@ def ceiling(P: dict, run_dir: Path, update: int | None) -> dict:
     """The ceiling record of one run's snapshot (the last one when `update` is None)."""
     arm = common.read_json(run_dir / "arm.json")
     snaps = S.snapshots(run_dir)
-    if not snaps:
-        raise SystemExit(f"{run_dir.relative_to(ROOT)}: no snapshot model_<update>.pt")
-    update = update or max(snaps)
-    if update not in snaps:
-        raise SystemExit(f"{run_dir.relative_to(ROOT)}: no snapshot at {update} (has {sorted(snaps)})")
+    ckpt = run_dir / "checkpoint.pt"
+    if not snaps and not ckpt.exists():
+        raise SystemExit(f"{run_dir.relative_to(ROOT)}: no snapshot model_<update>.pt and no checkpoint")
+    state = common.load_checkpoint(ckpt) if ckpt.exists() and update not in snaps else None
+    if state is None or (update is None and snaps and max(snaps) >= state["step"]):
+        update = update or max(snaps)
+        if update not in snaps:
+            raise SystemExit(f"{run_dir.relative_to(ROOT)}: no snapshot at {update} (has {sorted(snaps)})")
+        source, state = snaps[update], None
+    else:  # a carried run past its last snapshot: its checkpoint's model (the update it was stopped at)
+        if update not in (None, state["step"]):
+            raise SystemExit(f"{run_dir.relative_to(ROOT)}: no snapshot at {update} (snapshots {sorted(snaps)}, "
+                             f"checkpoint at {state['step']})")
+        source, update = ckpt, state["step"]
     env, evc, cfg, ds, _ = S.run_setup(P, arm["arm"], arm["sets"], arm["seed"], update)
     path = OUT / f"{run_dir.name}_{update}.json"
-    key = common.file_digest(snaps[update])
+    key = common.file_digest(source)
     if path.exists() and common.read_json(path).get("model") == key:
         return common.read_json(path)
     t0 = time.perf_counter()
-    model = fb_lib.load_model(snaps[update])
+    if state is None:
+        model = fb_lib.load_model(source)
+    else:
+        agent = fb_lib.FBAgent(cfg)
+        agent.load_state_dict(state["agent"])
+        model = agent.model.eval()
     labels = cfb.inference_labels(ds, cfg.inference_labels, arm["seed"])
     actions = ["actor"] + (["average"] if model.actor_avg is not None else [])
     rec = {"run": run_dir.name, "arm": arm["arm"], "sets": arm["sets"], "seed": arm["seed"], "update": update,
