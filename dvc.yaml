@@ -14,6 +14,7 @@ stages:
       - cfb_lib/classifiers.py
       - cfb_lib/common.py
       - cfb_lib/config.py
+      - cfb_lib/codec.py
       - cfb_lib/data.py
       - cfb_lib/envs.py
       - cfb_lib/evaluation.py
@@ -44,6 +45,7 @@ stages:
         - cfb_lib/collect.py
         - cfb_lib/common.py
         - cfb_lib/config.py
+        - cfb_lib/codec.py
         - cfb_lib/data.py
         - cfb_lib/envs.py
         - cfb_lib/long_run.py
@@ -83,6 +85,7 @@ stages:
       - cfb_lib/__init__.py
       - cfb_lib/common.py
       - cfb_lib/config.py
+      - cfb_lib/codec.py
       - cfb_lib/data.py
       - cfb_lib/envs.py
       - cfb_lib/evaluation.py
@@ -121,6 +124,7 @@ stages:
         - cfb_lib/cfb.py
         - cfb_lib/common.py
         - cfb_lib/config.py
+        - cfb_lib/codec.py
         - cfb_lib/data.py
         - cfb_lib/envs.py
         - cfb_lib/evaluation.py
@@ -168,6 +172,7 @@ stages:
         - cfb_lib/classifiers.py
         - cfb_lib/common.py
         - cfb_lib/config.py
+        - cfb_lib/codec.py
         - cfb_lib/data.py
         - cfb_lib/envs.py
         - cfb_lib/evaluation.py
@@ -209,6 +214,7 @@ stages:
       - cfb_lib/classifiers.py
       - cfb_lib/common.py
       - cfb_lib/config.py
+      - cfb_lib/codec.py
       - cfb_lib/data.py
       - cfb_lib/envs.py
       - cfb_lib/evaluation.py
@@ -260,6 +266,7 @@ stages:
         - cfb_lib/__init__.py
         - cfb_lib/common.py
         - cfb_lib/config.py
+        - cfb_lib/codec.py
         - cfb_lib/data.py
         - cfb_lib/envs.py
         - cfb_lib/evaluation.py
@@ -310,6 +317,7 @@ stages:
       - cfb_lib/classifiers.py
       - cfb_lib/common.py
       - cfb_lib/config.py
+      - cfb_lib/codec.py
       - cfb_lib/data.py
       - cfb_lib/dataset_size.py
       - cfb_lib/envs.py
@@ -354,6 +362,7 @@ stages:
       - cfb_lib/__init__.py
       - cfb_lib/common.py
       - cfb_lib/config.py
+      - cfb_lib/codec.py
       - cfb_lib/data.py
       - cfb_lib/envs.py
       - cfb_lib/evaluation.py

@@ -299,13 +299,20 @@ def atomic_savez(path: str | os.PathLike, **arrays: np.ndarray) -> Path:
 
     Entries carry a fixed timestamp, so the same arrays give the same file (and the same DVC hash).
     """
+    return atomic_npz(path, arrays)
+
+
+def atomic_npz(path: str | os.PathLike, arrays: dict[str, np.ndarray], lzma: bool = False) -> Path:
+    """`atomic_savez` with a choice of zip compression: deflate, or LZMA (smaller, slower; np.load reads it)."""
     import zipfile
 
+    method = zipfile.ZIP_LZMA if lzma else zipfile.ZIP_DEFLATED
+
     def w(tmp: str) -> None:
-        with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        with zipfile.ZipFile(tmp, "w", compression=method) as zf:
             for key, value in arrays.items():
                 info = zipfile.ZipInfo(f"{key}.npy", date_time=(1980, 1, 1, 0, 0, 0))
-                info.compress_type = zipfile.ZIP_DEFLATED
+                info.compress_type = method
                 with zf.open(info, "w", force_zip64=True) as fh:
                     np.lib.format.write_array(fh, np.asanyarray(value), allow_pickle=False)
 

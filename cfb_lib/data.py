@@ -22,7 +22,7 @@ import torch
 from tqdm.auto import tqdm
 
 import cfb_lib
-from cfb_lib import common, envs
+from cfb_lib import codec, common, envs
 from cfb_lib.rnd import RNDAgent, RNDConfig
 
 OBS_DIM, ACTION_DIM = 4, 2
@@ -144,6 +144,9 @@ class DatasetError(ValueError):
 FILE_FORMAT = "cfb_lib.data.dataset/2"
 """on-disk layout: SCHEMA's arrays but next_observation, replaced by `tail_index` [K] int64 (the rows whose
 next_observation is not the next row's observation) and `tail_next_observation` [K, 4] float32 (theirs)"""
+COMPACT_FORMAT = "cfb_lib.data.dataset/3"
+"""the same arrays in `codec`'s lossless compact encoding (byte planes, predicted tails, LZMA): the long runs'
+uniform sub-samples, where few rows follow each other (`save_dataset(compact=True)`)"""
 
 
 def pack_next_observation(observation: np.ndarray, next_observation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -164,13 +167,17 @@ def unpack_next_observation(observation: np.ndarray, tail_index: np.ndarray,
     return nxt
 
 
-def save_dataset(path: str | os.PathLike, ds: Dataset) -> Path:
-    """Validate and write `ds` atomically as a compressed .npz (`FILE_FORMAT`) with its metadata as JSON."""
+def save_dataset(path: str | os.PathLike, ds: Dataset, compact: bool = False) -> Path:
+    """Validate and write `ds` atomically as a compressed .npz (`FILE_FORMAT`, or `COMPACT_FORMAT` with
+    `compact`) with its metadata as JSON."""
     arrays = ds.arrays()
     _validate(arrays, str(path))
     tail, tail_next = pack_next_observation(arrays["observation"], arrays.pop("next_observation"))
-    return common.atomic_savez(path, **arrays, tail_index=tail, tail_next_observation=tail_next,
-                               format=np.array(FILE_FORMAT), meta=np.array(json.dumps(ds.meta, sort_keys=True)))
+    head = {"format": np.array(COMPACT_FORMAT if compact else FILE_FORMAT),
+            "meta": np.array(json.dumps(ds.meta, sort_keys=True))}
+    if compact:
+        return common.atomic_npz(path, {**codec.encode(arrays, tail, tail_next), **head}, lzma=True)
+    return common.atomic_savez(path, **arrays, tail_index=tail, tail_next_observation=tail_next, **head)
 
 
 def _validate(arrays: dict[str, np.ndarray], name: str) -> None:
@@ -200,6 +207,15 @@ def load_dataset(path: str | os.PathLike) -> Dataset:
             arrays = {k: f[k] for k in f.files}
     except Exception as e:  # noqa: BLE001 - zip/pickle/format errors, re-raised with the file name
         raise DatasetError(f"{path}: not a readable .npz dataset ({type(e).__name__}: {e})") from e
+    if str(arrays.get("format", "")) == COMPACT_FORMAT:
+        try:
+            decoded, tail, tail_next = codec.decode(arrays)
+        except (ValueError, KeyError, TypeError) as e:
+            raise DatasetError(f"{path}: a corrupt compact dataset ({e})") from e
+        if len(tail) == 0 or tail[-1] != len(decoded.get("observation", ())) - 1:
+            raise DatasetError(f"{path}: tail_index is inconsistent with the observation rows")
+        decoded["next_observation"] = unpack_next_observation(decoded["observation"], tail, tail_next)
+        arrays = {**decoded, **{k: arrays[k] for k in ("meta",) if k in arrays}}
     if "next_observation" not in arrays and {"tail_index", "tail_next_observation", "observation"} <= set(arrays):
         tail, tail_next = arrays.pop("tail_index"), arrays.pop("tail_next_observation")
         n = len(arrays["observation"])
