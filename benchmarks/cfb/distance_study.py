@@ -6,8 +6,8 @@ reference. Per member, with the default profile's settings and library code:
 
 1. Its test data: the `collect@<context>` stage's collection (`data.test_steps` reward-free RND transitions
    with free starts; no random baseline), of which the classifiers and the Δr check use only the
-   `data.inference_size` sub-sample. That sub-sample is kept in `data/study/distance/` (stored with
-   `python -m cfb_lib.store track data/study/distance`), so the study continues on another machine.
+   `data.inference_size` sub-sample. That sub-sample is kept in `data/study/distance/` (stored until 2026-12-25 with
+   `python -m cfb_lib.store track data/study/distance`; commit `fb6cc35` holds it), so the study continues on another machine.
 2. Per seed: the two classifiers (`classifiers` section; as the classifiers stage trains them), kept beside
    it, and the Δr check on the seed's z-inference labels (`cfb.delta_r_report`: AUC, lowest-decile share,
    mean |Δr| on the unchanged labels).
@@ -40,7 +40,7 @@ import ceiling_vs_updates as cvu  # noqa: E402
 from cfb_lib import cfb, classifiers as clf_lib, common, config, data, envs, evaluation as ev  # noqa: E402
 
 PROFILE = ROOT / "profiles/distance.yaml"
-STUDY = ROOT / "data/study/distance"  # inference sub-samples and classifiers (stored)
+STUDY = ROOT / "data/study/distance"  # inference sub-samples and classifiers (in the store of fb6cc35)
 OUT = ROOT / "results/distance_study"  # per-point JSON (git)
 REFERENCE = "top_left"
 
