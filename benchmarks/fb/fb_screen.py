@@ -373,11 +373,42 @@ def report(P: dict, update: int, reps: int, refresh: bool = False) -> None:
     effects = lever_effects(pd.DataFrame(summ))
     if len(effects):  # needs the default arm at this update
         common.atomic_write_text(RESULTS / f"effects{sfx}.md", effects.to_markdown(index=False) + "\n")
+    pairs = data_pairs(list(points.values()), reps)
+    if len(pairs):
+        common.atomic_write_text(RESULTS / f"data_pairs{sfx}.md", pairs.to_markdown(index=False) + "\n")
+        common.atomic_write_text(RESULTS / f"data_pairs{sfx}.csv", pairs.to_csv(index=False))
     plot_curves(P)
     plot_bars(pd.DataFrame(summ), ROOT / f"figures/fb_screen_bars{sfx}")
     print(table.to_string(index=False))
     print(rank.to_string(index=False))
     print(effects.to_string(index=False))
+
+
+DATA_PAIRS = {"run_default": "default", "run_action_repeat2": "action_repeat2", "run_ar2_z200": "ar2_z200"}
+"""each arm on a long run's uniform sub-sample, and the same arm on the committed first-1M data"""
+
+
+def data_pairs(points: list[dict], reps: int) -> pd.DataFrame:
+    """Each arm of `DATA_PAIRS` on both kinds of data, restricted to the seeds both have: per way of acting,
+    the pooled IQM [95 % CI] of each train task and the mean of the four (the issue's side-by-side table)."""
+    rows = []
+    for new, old in DATA_PAIRS.items():
+        by = {arm: {r["seed"]: r for r in points if r["arm"] == arm} for arm in (new, old)}
+        seeds = sorted(set(by[new]) & set(by[old]))
+        if not seeds:
+            continue
+        for action in ACTION_NAMES:
+            if any(action not in by[a][s]["returns"] for a in (new, old) for s in seeds):
+                continue
+            for arm, data_name in ((old, "first 1M of one run"), (new, "uniform 1M of a 10M-step run")):
+                cells = {t: ev.iqm_ci(np.concatenate([by[arm][s]["returns"][action][t] for s in seeds]), reps=reps, seed=0)
+                         for t in envs.TASKS}
+                rows.append({"arm": old, "data": data_name, "run arm": arm, "action": action,
+                             "seeds": " ".join(map(str, seeds)),
+                             **{t.removeprefix("reach_").replace("_", " "): f"{c[0]:.0f} [{c[1]:.0f}, {c[2]:.0f}]"
+                                for t, c in cells.items()},
+                             "mean of 4": round(float(np.mean([c[0] for c in cells.values()])), 1)})
+    return pd.DataFrame(rows)
 
 
 def lever_effects(summary: pd.DataFrame, baseline: tuple[str, str] = ("default", "actor")) -> pd.DataFrame:
