@@ -212,10 +212,9 @@ def load_dataset(path: str | os.PathLike) -> Dataset:
             decoded, tail, tail_next = codec.decode(arrays)
         except (ValueError, KeyError, TypeError) as e:
             raise DatasetError(f"{path}: a corrupt compact dataset ({e})") from e
-        if len(tail) == 0 or tail[-1] != len(decoded.get("observation", ())) - 1:
-            raise DatasetError(f"{path}: tail_index is inconsistent with the observation rows")
-        decoded["next_observation"] = unpack_next_observation(decoded["observation"], tail, tail_next)
-        arrays = {**decoded, **{k: arrays[k] for k in ("meta",) if k in arrays}}
+        # the packed tails as the plain layout stores them: checked and unpacked below, as for that layout
+        arrays = {**decoded, "tail_index": tail, "tail_next_observation": tail_next,
+                  **{k: arrays[k] for k in ("meta",) if k in arrays}}
     if "next_observation" not in arrays and {"tail_index", "tail_next_observation", "observation"} <= set(arrays):
         tail, tail_next = arrays.pop("tail_index"), arrays.pop("tail_next_observation")
         n = len(arrays["observation"])
