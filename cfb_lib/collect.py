@@ -56,8 +56,7 @@ def run(name: str, params_path: str | os.PathLike = "params.yaml", root: str | o
     else:
         ds = collected[0]
     baseline = collected[-1] if cfg.random_baseline_steps != 0 else None
-    # a sub-sample keeps few consecutive rows: stored in the compact encoding (`codec`), the rest as before
-    data_lib.save_dataset(root / DATA_DIR / f"{ctx.name}.npz", ds, compact=bool(exorl or long))
+    data_lib.save_dataset(root / DATA_DIR / f"{ctx.name}.npz", ds)
     inference = data_lib.subsample(ds, cfg.inference_size, cfg.seed)
     data_lib.save_dataset(root / DATA_DIR / f"{ctx.name}_inference.npz", inference)
     coverage = {"rnd": round(float(data_lib.coverage(ds, ctx, cfg.coverage_cell)), 4)}

@@ -145,8 +145,9 @@ FILE_FORMAT = "cfb_lib.data.dataset/2"
 """on-disk layout: SCHEMA's arrays but next_observation, replaced by `tail_index` [K] int64 (the rows whose
 next_observation is not the next row's observation) and `tail_next_observation` [K, 4] float32 (theirs)"""
 COMPACT_FORMAT = "cfb_lib.data.dataset/3"
-"""the same arrays in `codec`'s lossless compact encoding (byte planes, predicted tails, LZMA): the long runs'
-uniform sub-samples, where few rows follow each other (`save_dataset(compact=True)`)"""
+"""the same arrays in `codec`'s lossless compact encoding (byte planes, predicted tails, LZMA): what
+`save_dataset` writes; 25-30 % smaller than `FILE_FORMAT` (a long run's uniform sub-sample, where few rows
+follow each other: 29 %)"""
 
 
 def pack_next_observation(observation: np.ndarray, next_observation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -167,9 +168,9 @@ def unpack_next_observation(observation: np.ndarray, tail_index: np.ndarray,
     return nxt
 
 
-def save_dataset(path: str | os.PathLike, ds: Dataset, compact: bool = False) -> Path:
-    """Validate and write `ds` atomically as a compressed .npz (`FILE_FORMAT`, or `COMPACT_FORMAT` with
-    `compact`) with its metadata as JSON."""
+def save_dataset(path: str | os.PathLike, ds: Dataset, compact: bool = True) -> Path:
+    """Validate and write `ds` atomically as a compressed .npz (`COMPACT_FORMAT`; `FILE_FORMAT` with
+    `compact=False`, which `load_dataset` reads as well) with its metadata as JSON."""
     arrays = ds.arrays()
     _validate(arrays, str(path))
     tail, tail_next = pack_next_observation(arrays["observation"], arrays.pop("next_observation"))

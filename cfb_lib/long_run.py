@@ -185,7 +185,7 @@ def finish(ds: data_lib.Dataset, metrics: dict, out_dir: str | os.PathLike,
            metrics_path: str | os.PathLike | None) -> Path:
     """Write the sub-sample (out_dir/train.npz) and the metrics atomically, then drop the checkpoint."""
     out_dir = Path(out_dir)
-    path = data_lib.save_dataset(out_dir / "train.npz", ds, compact=True)
+    path = data_lib.save_dataset(out_dir / "train.npz", ds)
     if metrics_path is not None:
         common.write_json(metrics_path, metrics)
     (out_dir / "checkpoint.pt").unlink(missing_ok=True)

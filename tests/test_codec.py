@@ -59,8 +59,8 @@ def test_predictor_is_fitted_rounded_and_identity_on_few_rows():
 
 
 def test_compact_file_round_trips_exactly_is_deterministic_and_smaller(tmp_path, sub):
-    plain = data.save_dataset(tmp_path / "plain.npz", sub)
-    a = data.save_dataset(tmp_path / "a.npz", sub, compact=True)
+    plain = data.save_dataset(tmp_path / "plain.npz", sub, compact=False)
+    a = data.save_dataset(tmp_path / "a.npz", sub)  # the default encoding
     b = data.save_dataset(tmp_path / "b.npz", data.load_dataset(a), compact=True)
     assert a.read_bytes() == b.read_bytes()  # decoding and re-encoding gives the same bytes
     back = data.load_dataset(a)

@@ -101,7 +101,7 @@ def test_corrupt_and_mismatched_files_fail_naming_the_file(tmp_path, small):
 
 
 def test_file_stores_next_observation_only_at_episode_ends_and_rebuilds_it_exactly(tmp_path, small):
-    p = data.save_dataset(tmp_path / "d.npz", small)
+    p = data.save_dataset(tmp_path / "d.npz", small, compact=False)  # the plain layout (older files)
     with np.load(p, allow_pickle=False) as f:
         assert "next_observation" not in f.files and "physics" not in f.files
         assert str(f["format"]) == data.FILE_FORMAT
@@ -109,7 +109,7 @@ def test_file_stores_next_observation_only_at_episode_ends_and_rebuilds_it_exact
         np.testing.assert_array_equal(f["tail_index"], [999, 1999])
     # a shuffled sub-sample has (almost) no row followed by its successor: every row is a tail, still exact
     sub = small.subset(np.random.default_rng(0).permutation(len(small))[:300])
-    back = data.load_dataset(data.save_dataset(tmp_path / "s.npz", sub))
+    back = data.load_dataset(data.save_dataset(tmp_path / "s.npz", sub, compact=False))
     np.testing.assert_array_equal(back.next_observation, sub.next_observation)
     # a tail index outside the rows is a clear error, not a silent wrong array
     with np.load(p, allow_pickle=False) as f:
