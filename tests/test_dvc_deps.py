@@ -143,3 +143,19 @@ def test_closure_and_digest_follow_modules_inside_packages(scratch_lib):
     base = common.code_digest(["td7"])
     scratch_lib.edit("td7/nets", "    return x / x.abs()", "    return 2 * x / x.abs()")
     assert common.code_digest(["td7"]) != base
+
+
+def test_record_deps_keeps_upstream_outputs_and_the_folders_that_hold_them():
+    """`tools/dvc_record_deps.py` re-hashes code only: a dependency that is an upstream output, lies inside one,
+    or is a folder holding one (a stage that depends on `data/datasets`) keeps its recorded hash."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("dvc_record_deps", ROOT / "tools" / "dvc_record_deps.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    outs = {"data/datasets/train.npz", "data/models/fb"}
+    assert tool._inside("data/datasets/train.npz", outs)
+    assert tool._inside("data/models/fb/seed0/model.pt", outs)
+    assert tool._inside("data/datasets", outs)  # holds an upstream output
+    assert not tool._inside("data/datasets_old", outs) and not tool._inside("cfb_lib/data.py", outs)
+    assert not tool._inside("data/models/fb2", outs)

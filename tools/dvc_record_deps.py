@@ -19,7 +19,10 @@ from dvc.repo import Repo
 
 
 def _inside(path: str, outs: set[str]) -> bool:
-    return any(path == o or path.startswith(o.rstrip("/") + "/") for o in outs)
+    """`path` is an upstream output, lies inside one, or is a folder that holds one (data/datasets)."""
+    def under(a: str, b: str) -> bool:
+        return a == b or a.startswith(b.rstrip("/") + "/")
+    return any(under(path, o) or under(o, path) for o in outs)
 
 
 def main(targets: list[str]) -> None:
