@@ -821,3 +821,32 @@ def test_fourier_features_are_what_every_network_sees_and_survive_the_model_file
         FBArch(**{**TINY_ARCH, "fourier_freqs": (0.0,)})
     with pytest.raises(ConfigError, match="fourier_freqs"):
         from_dict(FBArch, {"fourier_freqs": ["a"]}, "arch")
+
+
+def test_adoption_check_needs_the_mean_and_two_rows_apart_and_ignores_dense_tails():
+    """An arm is adoptable only above the default on the mean of Table 1's train rows with its CI above the
+    default's on two rows; [~1e-80, ~1e-80] against [0, 0] is no row apart; arms short of seeds are left out."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("adoption_check", Path(__file__).resolve().parents[1]
+                                                  / "benchmarks/fb/adoption_check.py")
+    A = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(A)
+    tasks = ["reach_top_left", "reach_top_right", "reach_bottom_right"]
+    default = {"reach_top_left": (250.0, 120.0, 440.0), "reach_top_right": (150.0, 0.0, 310.0),
+               "reach_bottom_right": (0.0, 0.0, 0.0)}
+    tails = [1e-80] * 10
+
+    def point(tl, tr, br=tails):
+        return {"returns": {"actor": {"reach_top_left": tl, "reach_top_right": tr, "reach_bottom_left": tails,
+                                      "reach_bottom_right": br}}}
+
+    good = {s: point([900.0 + s] * 10, [700.0] * 10) for s in range(3)}  # two rows apart, the third [~0, ~0]
+    one_row = {s: point([900.0] * 10, [200.0] * 10) for s in range(3)}  # top left apart only
+    few = {0: point([990.0] * 10, [990.0] * 10)}
+    df = A.check({"good": good, "one_row": one_row, "few": few}, default, tasks, min_seeds=3, reps=200, seed=0)
+    assert list(df["arm"]) == ["good", "one_row"]  # best mean first; 'few' has one seed
+    g = df.set_index("arm")
+    assert g.at["good", "adoptable"] and g.at["good", "rows apart"] == "top left / top right"
+    assert not g.at["one_row", "adoptable"] and g.at["one_row", "rows apart"] == "top left"
+    assert g.at["good", "short of the bar (TL / TR / BL / BR)"] == "0 / 0 / 500 / 300"

@@ -78,6 +78,7 @@ ARMS: dict[str, list[str]] = {
     "run_default": ["data.train_run=k1"],
     "run_action_repeat2": ["env.action_repeat=2", "data.train_run=k2"],
     "run_ar2_z200": ["env.action_repeat=2", "fb.arch.z_dim=200", "data.train_run=k2"],
+    "run_action_repeat4": ["env.action_repeat=4", "data.train_run=k4"],  # k = 2 left bottom right at 0: the horizon
 }
 """the levers of the screen, each alone, and the pairs the first results suggest: k = 4 gains the far targets
 and loses the near one (paired with the actor levers), and past 60k its returns and F's greedy policy jump
@@ -384,7 +385,8 @@ def report(P: dict, update: int, reps: int, refresh: bool = False) -> None:
     print(effects.to_string(index=False))
 
 
-DATA_PAIRS = {"run_default": "default", "run_action_repeat2": "action_repeat2", "run_ar2_z200": "ar2_z200"}
+DATA_PAIRS = {"run_default": "default", "run_action_repeat2": "action_repeat2", "run_ar2_z200": "ar2_z200",
+              "run_action_repeat4": "action_repeat4"}
 """each arm on a long run's uniform sub-sample, and the same arm on the committed first-1M data"""
 
 
