@@ -70,15 +70,18 @@ def main() -> None:
 
 
 def figure(runs: dict[str, dict]) -> None:
-    """Room shares per chunk (one panel per run), then the occupancy of each sub-sample and of the committed data."""
+    """Room shares per chunk (top row, one panel per run) and the occupancy of each sub-sample and of the
+    committed data (bottom row)."""
     samples = {n: ROOT / long_run.DATA_DIR / n / "train.npz" for n in runs}
     samples = {n: p for n, p in samples.items() if p.exists()}
     committed = ROOT / "data/datasets/train.npz"
     maps = {**{f"{n}: uniform 1M of the run": p for n, p in samples.items()},
             **({"committed: first 1M of a run": committed} if committed.exists() else {})}
-    ncol = len(runs) + len(maps)
-    fig, axes = plt.subplots(1, ncol, figsize=(3.4 * ncol, 3.2), squeeze=False)
-    axes = axes[0]
+    ncol = max(len(runs), len(maps))
+    fig, grid = plt.subplots(2, ncol, figsize=(3.6 * ncol, 6.8), squeeze=False)
+    axes, map_axes = grid[0], grid[1]
+    for ax in [*axes[len(runs):], *map_axes[len(maps):]]:
+        ax.set_visible(False)
     for ax, (name, m) in zip(axes, runs.items()):
         shares = np.array([[c["room_share"][r] for r in data.ROOMS] for c in m["chunks"]])  # [chunks, 4]
         lo = np.array([c["physics_steps"][0] for c in m["chunks"]]) / 1e6  # [chunks] M physics steps
@@ -89,11 +92,11 @@ def figure(runs: dict[str, dict]) -> None:
                    label=r.replace("_", " "), edgecolor="white", linewidth=0.5)
             bottom += shares[:, i]
         ax.set(xlim=(0, lo[-1] + width[-1]), ylim=(0, 1), xlabel="physics steps of the run (M)",
-               ylabel="room share of the chunk", title=f"{name} (k = {m['action_repeat']}): room per 1M-step chunk")
+               ylabel="room share of the chunk", title=f"{name} (k = {m['action_repeat']}): rooms per 1M-step chunk")
         if ax is axes[0]:
             ax.legend(loc="lower left", fontsize=7, framealpha=0.85)
     train = envs.get_context("train")
-    for ax, (title, path) in zip(axes[len(runs):], maps.items()):
+    for ax, (title, path) in zip(map_axes, maps.items()):
         ds = data.load_dataset(path)
         im = plots.heatmap(ax, data.occupancy(ds.next_observation[:, :2], 0.01), 0.01)
         fig.colorbar(im, ax=ax, fraction=0.046, pad=0.03, label="log10(1 + visits), 1 cm cells")
