@@ -49,10 +49,16 @@ def run(name: str, params_path: str | os.PathLike = "params.yaml", root: str | o
             ds = data_lib.subsample(ds, cfg.train_steps, cfg.train_sample_seed)
         ds.timing = {"seconds": round(time.perf_counter() - t1, 2), **common.machine_info()}
     elif long:  # resumable: an interrupted stage continues from the run's last chunk checkpoint
-        run_dir = root / CACHE_DIR / f"train_run-{common.config_hash(long_run.run_key(ctx, cfg, action_repeat))}"
-        ds, run_metrics = long_run.run(run_dir, ctx, cfg.train_run_steps, cfg.train_steps, cfg, action_repeat,
-                                       cfg.train_sample_seed, cfg.chunk_steps, progress)
-        long_run.finish(ds, run_metrics, run_dir, None)  # the run's chunk statistics go into this stage's metrics
+        key = long_run.run_key(ctx, cfg, action_repeat)
+        if (named := long_run.find_finished(root / long_run.DATA_DIR, key)) is not None:
+            # a finished run of the same settings made by `python -m cfb_lib.long_run` is taken, not re-collected
+            print(f"train: the finished long run {named[0].relative_to(root)} has these settings; taken as it is")
+            ds, run_metrics = named[1], named[2]
+        else:
+            run_dir = root / CACHE_DIR / f"train_run-{common.config_hash(key)}"
+            ds, run_metrics = long_run.run(run_dir, ctx, cfg.train_run_steps, cfg.train_steps, cfg, action_repeat,
+                                           cfg.train_sample_seed, cfg.chunk_steps, progress)
+            long_run.finish(ds, run_metrics, run_dir, None)  # its chunk statistics go into this stage's metrics
     else:
         ds = collected[0]
     baseline = collected[-1] if cfg.random_baseline_steps != 0 else None

@@ -13,13 +13,16 @@ Per chunk of `chunk_steps` physics steps it records room shares, doorway crossin
 dense coverage, and writes a checkpoint (agent, optimisers, replay ring, open episodes, environment
 states, every generator, the sample so far, the chunk statistics): a run stopped at any point resumes
 from its last chunk and ends with the same bytes as an uninterrupted run on the same CPU type (test).
-The checkpoint is removed once the sub-sample is written.
+The checkpoint is removed once the sub-sample is written; a finished run (its `train.npz` and `run.json`,
+which records its settings) is taken as it is by a later call with the same settings, so the data stage
+uses a run made here (`python -m cfb_lib.long_run`) instead of collecting it again.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import os
 import time
 from pathlib import Path
@@ -32,6 +35,9 @@ from cfb_lib import common, config, data as data_lib, envs
 
 CHECKPOINT_FORMAT = "cfb_lib.long_run.checkpoint/1"
 DATA_DIR, METRICS_DIR = Path("data/study/train_run"), Path("metrics/train_run")
+RUN_FILE = "run.json"
+"""a finished run's metrics with its settings (`run_key`), beside its sub-sample: a folder holding both is taken
+as it is (`finished`), not collected again"""
 PAIRS = [(a, b) for i, a in enumerate(data_lib.ROOMS) for b in data_lib.ROOMS[i + 1:]]
 """unordered room pairs whose doorway crossings are counted"""
 
@@ -79,6 +85,33 @@ def run_key(context: envs.Context, cfg: data_lib.DataConfig, action_repeat: int)
             "stagger": cfg.stagger, "starts": cfg.starts_of(context)}
 
 
+def _json(x):
+    return json.loads(json.dumps(x))  # tuples as lists: a key compares equal to its JSON copy
+
+
+def finished(out_dir: str | os.PathLike, key: dict) -> tuple[data_lib.Dataset, dict] | None:
+    """(sub-sample, metrics) of the finished run in `out_dir` when its `RUN_FILE` records the settings `key`,
+    else None (no such run, or one of other settings)."""
+    out_dir = Path(out_dir)
+    if not ((out_dir / RUN_FILE).exists() and (out_dir / "train.npz").exists()):
+        return None
+    metrics = common.read_json(out_dir / RUN_FILE)
+    if metrics.get("key") != _json(key):
+        return None
+    ds = data_lib.load_dataset(out_dir / "train.npz")
+    ds.timing = {"seconds": metrics["seconds"], "pieces": metrics["pieces"], "code_version": metrics["code_version"],
+                 "from_cache": True}  # when and where it was collected
+    return ds, metrics
+
+
+def find_finished(root: str | os.PathLike, key: dict) -> tuple[Path, data_lib.Dataset, dict] | None:
+    """The first finished run of settings `key` among the folders of `root` (`DATA_DIR`: the named runs)."""
+    for d in sorted(p for p in Path(root).glob("*") if p.is_dir()):
+        if (got := finished(d, key)) is not None:
+            return d, *got
+    return None
+
+
 def run(out_dir: str | os.PathLike, context: str | envs.Context, run_steps: int, sample_size: int,
         cfg: data_lib.DataConfig, action_repeat: int = 1, sample_seed: int = 42, chunk_steps: int = 1_000_000,
         progress: bool = True, stop_after_chunks: int | None = None) -> tuple[data_lib.Dataset, dict] | None:
@@ -87,6 +120,7 @@ def run(out_dir: str | os.PathLike, context: str | envs.Context, run_steps: int,
 
     Resumes from out_dir/checkpoint.pt when its settings match (another run's checkpoint is an error naming
     the difference). `stop_after_chunks` stops after writing that many checkpoints in this call (returns None).
+    A finished run of the same settings in out_dir (`finished`) is returned as it is.
     """
     out_dir = Path(out_dir)
     ctx = envs.get_context(context)
@@ -95,6 +129,10 @@ def run(out_dir: str | os.PathLike, context: str | envs.Context, run_steps: int,
     if run_steps % k or chunk_steps % k:
         raise ValueError(f"run_steps {run_steps} and chunk_steps {chunk_steps} must be multiples of the action "
                          f"repeat {k}")
+    key = run_key(ctx, dataclasses.replace(cfg, train_run_steps=run_steps, train_steps=sample_size,
+                                           train_sample_seed=sample_seed, chunk_steps=chunk_steps), k)
+    if (done := finished(out_dir, key)) is not None:
+        return done
     per_env = -(-(run_steps // k) // (cfg.n_envs * T))
     col = data_lib.Collector(ctx, per_env, cfg.n_envs, cfg.seed, cfg.agent, cfg.rnd, cfg.device, cfg.stagger,
                              cfg.starts_of(ctx), k)
@@ -105,8 +143,6 @@ def run(out_dir: str | os.PathLike, context: str | envs.Context, run_steps: int,
     keep = np.sort(np.random.default_rng(sample_seed).choice(col.total, size=sample_size, replace=False))
     sample = {key: np.zeros((sample_size, *shape), dtype) for key, (shape, dtype) in data_lib.SCHEMA.items()}
     stats, kept, pieces = Stats(n_chunks, cfg.coverage_cell), 0, []
-    key = run_key(ctx, dataclasses.replace(cfg, train_run_steps=run_steps, train_steps=sample_size,
-                                           train_sample_seed=sample_seed, chunk_steps=chunk_steps), k)
     ckpt = out_dir / "checkpoint.pt"
     if ckpt.exists():
         state = common.load_checkpoint(ckpt)
@@ -175,7 +211,7 @@ def run(out_dir: str | os.PathLike, context: str | envs.Context, run_steps: int,
                "sample": {**sample_stats.summary([0], ctx),
                           "coverage": round(data_lib.coverage(ds, ctx, cfg.coverage_cell), 4)},
                "chunks": chunks, "seconds": ds.timing["seconds"], "pieces": pieces,
-               "code_version": ds.timing["code_version"]}
+               "code_version": ds.timing["code_version"], "key": _json(key)}
     if sample_size % chunk_rows == 0:  # the run's first sample_size transitions, what a plain collection keeps
         metrics["first"] = stats.summary(slice(0, sample_size // chunk_rows), ctx)
     return ds, metrics
@@ -183,9 +219,11 @@ def run(out_dir: str | os.PathLike, context: str | envs.Context, run_steps: int,
 
 def finish(ds: data_lib.Dataset, metrics: dict, out_dir: str | os.PathLike,
            metrics_path: str | os.PathLike | None) -> Path:
-    """Write the sub-sample (out_dir/train.npz) and the metrics atomically, then drop the checkpoint."""
+    """Write the sub-sample (out_dir/train.npz), its record (out_dir/`RUN_FILE`) and the metrics atomically,
+    then drop the checkpoint."""
     out_dir = Path(out_dir)
     path = data_lib.save_dataset(out_dir / "train.npz", ds)
+    common.write_json(out_dir / RUN_FILE, metrics)
     if metrics_path is not None:
         common.write_json(metrics_path, metrics)
     (out_dir / "checkpoint.pt").unlink(missing_ok=True)

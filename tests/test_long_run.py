@@ -69,6 +69,30 @@ def test_stopped_run_resumes_to_the_same_bytes(whole, tmp_path):
     _assert_same(data.load_dataset(tmp_path / "train.npz"), whole[0])
 
 
+def test_finished_run_is_taken_not_collected_again(whole, tmp_path, monkeypatch):
+    """A folder with a finished run's sub-sample and record (`finish`) is returned as it is by a later call of
+    the same settings (no collector is built), and not for other settings; `find_finished` finds it by key."""
+    ds, metrics = whole
+    long_run.finish(ds, metrics, tmp_path / "k2", None)
+    key = metrics["key"]
+    assert key["action_repeat"] == 2 and key["sample_seed"] == 5 and key["run_steps"] == 8000
+
+    def no_collector(*a, **k):
+        raise AssertionError("a finished run was collected again")
+
+    monkeypatch.setattr(data, "Collector", no_collector)
+    again, m = long_run.run(tmp_path / "k2", **RUN)
+    _assert_same(again, ds)
+    assert m == metrics and again.timing["seconds"] == metrics["seconds"]
+    assert long_run.finished(tmp_path / "k2", {**key, "sample_seed": 6}) is None  # other settings: not this run
+    with pytest.raises(AssertionError, match="collected again"):  # and run() would collect them
+        long_run.run(tmp_path / "k2", **{**RUN, "sample_seed": 6})
+    (tmp_path / "other").mkdir()
+    found = long_run.find_finished(tmp_path, key)
+    assert found is not None and found[0] == tmp_path / "k2"
+    assert long_run.find_finished(tmp_path, {**key, "seed": 9}) is None
+
+
 def test_checkpoint_of_other_settings_is_refused(tmp_path):
     long_run.run(tmp_path, **RUN, stop_after_chunks=1)
     with pytest.raises(ValueError, match="other settings.*sample_seed"):
@@ -150,6 +174,16 @@ def test_collect_stage_subsamples_a_long_run(tmp_path, whole):
     _assert_same(data.load_dataset(tmp_path / "data/datasets/train.npz"), whole[0])
     assert m["subsample_of"] == 4500 and m["subsample_seed"] == 5 and m["run"]["chunks"] == whole[1]["chunks"]
     assert not list((tmp_path / "data/cache").glob("train_run-*/checkpoint.pt"))  # dropped once written
+    # a finished named run of the same settings (`python -m cfb_lib.long_run`) is taken instead of collecting
+    import shutil
+
+    shutil.rmtree(tmp_path / "data/cache")
+    long_run.finish(*whole, tmp_path / long_run.DATA_DIR / "k2", None)
+    (tmp_path / "data/datasets/train.npz").unlink()
+    m2 = collect.run("train", path, tmp_path, progress=False)
+    _assert_same(data.load_dataset(tmp_path / "data/datasets/train.npz"), whole[0])
+    assert not list((tmp_path / "data/cache").glob("train_run-*"))  # nothing collected
+    assert m2["run"]["chunks"] == whole[1]["chunks"] and m2["collection_seconds"] == round(whole[1]["seconds"], 1)
 
 
 def test_exorl_buffer_is_subsampled_to_train_steps(tmp_path):
