@@ -837,9 +837,9 @@ def test_adoption_check_needs_the_mean_and_two_rows_apart_and_ignores_dense_tail
                "reach_bottom_right": (0.0, 0.0, 0.0)}
     tails = [1e-80] * 10
 
-    def point(tl, tr, br=tails):
-        return {"returns": {"actor": {"reach_top_left": tl, "reach_top_right": tr, "reach_bottom_left": tails,
-                                      "reach_bottom_right": br}}}
+    def point(tl, tr, br=tails, sets=("data.train_run=k2",)):
+        return {"sets": list(sets), "returns": {"actor": {"reach_top_left": tl, "reach_top_right": tr,
+                                                          "reach_bottom_left": tails, "reach_bottom_right": br}}}
 
     good = {s: point([900.0 + s] * 10, [700.0] * 10) for s in range(3)}  # two rows apart, the third [~0, ~0]
     one_row = {s: point([900.0] * 10, [200.0] * 10) for s in range(3)}  # top left apart only
@@ -850,3 +850,8 @@ def test_adoption_check_needs_the_mean_and_two_rows_apart_and_ignores_dense_tail
     assert g.at["good", "adoptable"] and g.at["good", "rows apart"] == "top left / top right"
     assert not g.at["one_row", "adoptable"] and g.at["one_row", "rows apart"] == "top left"
     assert g.at["good", "short of the bar (TL / TR / BL / BR)"] == "0 / 0 / 500 / 300"
+    assert g.at["good", "data"] == "uniform 1M of k2"
+    old_data = {s: point([950.0] * 10, [800.0] * 10, sets=()) for s in range(3)}  # the first-1M data
+    assert len(A.check({"old": old_data}, default, tasks, 3, 200, 0)) == 0  # not a candidate by default
+    anyd = A.check({"old": old_data}, default, tasks, 3, 200, 0, any_data=True).set_index("arm")
+    assert anyd.at["old", "data"] == "first 1M" and anyd.at["old", "adoptable"]

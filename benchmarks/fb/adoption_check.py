@@ -9,11 +9,13 @@ episodes pooled, IQM with a 95 % stratified-bootstrap CI (`evaluation.iqm_ci`, T
 `bootstrap_seed`). The screen's points are those episodes (`fb_screen.py report`), one per run and snapshot,
 so nothing is re-evaluated. The committed default is read from `results/table1.csv` (FB, train context).
 
-An arm (with its way of acting) is *adoptable* when its mean over the three rows is above the committed
+Only arms trained on a long run's uniform sub-sample (`data.train_run=<name>`, the paper's kind of data) are
+candidates unless `--any-data`: the issue adopts the new data together with the arm. An arm (with its way of
+acting) is *adoptable* when its mean over the three rows is above the committed
 default's and its CI lies above the default's on at least two of the three rows (its low end more than half a
 point above the default's high end). The best adoptable arm is the one with the highest mean. The table also says how far
 each arm stays below the train bar (850 / 600 / 500 / 300 on TL / TR / BL / BR), bottom left included.
-Writes `results/fb_screen/adoption_<update/1000>k.{md,csv}`.
+Writes `results/fb_screen/adoption_<update/1000>k{,_any_data}.{md,csv}`.
 """
 
 from __future__ import annotations
@@ -68,8 +70,14 @@ def arm_points(points_dir: Path, update: int) -> dict[str, dict[int, dict]]:
     return out
 
 
+def data_of(point: dict) -> str:
+    """The train data of a screen point's arm: a long run's name, or the first 1M of one run."""
+    runs = [s.split("=", 1)[1] for s in point.get("sets", []) if s.startswith("data.train_run=")]
+    return f"uniform 1M of {runs[-1]}" if runs else "first 1M"
+
+
 def check(points: dict[str, dict[int, dict]], default: dict[str, tuple[float, float, float]], tasks: list[str],
-          min_seeds: int, reps: int, seed: int) -> pd.DataFrame:
+          min_seeds: int, reps: int, seed: int, any_data: bool = False) -> pd.DataFrame:
     """One row per arm and way of acting with at least `min_seeds` seeds: Table 1's train rows pooled over the
     seeds, the mean of those rows, the rows whose CI lies above the default's, the verdict and how far each of
     the four train tasks stays below the bar. Best mean first."""
@@ -79,12 +87,15 @@ def check(points: dict[str, dict[int, dict]], default: dict[str, tuple[float, fl
         if len(by_seed) < min_seeds:
             continue
         seeds = sorted(by_seed)
+        data = data_of(by_seed[seeds[0]])
+        if not any_data and data == "first 1M":
+            continue
         for action in sorted(set.intersection(*(set(by_seed[s]["returns"]) for s in seeds))):
             cell = {t: ev.iqm_ci(np.concatenate([by_seed[s]["returns"][action][t] for s in seeds]), reps=reps,
                                  seed=seed) for t in envs.TASKS}
             apart = [t for t in tasks if cell[t][1] > default[t][2] + APART]
             mean = float(np.mean([cell[t][0] for t in tasks]))
-            rows.append({"arm": arm, "action": action, "seeds": " ".join(map(str, seeds)),
+            rows.append({"arm": arm, "data": data, "action": action, "seeds": " ".join(map(str, seeds)),
                          **{short(t): f"{cell[t][0]:.0f} [{cell[t][1]:.0f}, {cell[t][2]:.0f}]" for t in tasks},
                          "mean of Table 1's rows": round(mean, 1), "Δ mean vs default": round(mean - base_mean, 1),
                          "rows apart": " / ".join(short(t) for t in apart) or "none",
@@ -102,13 +113,14 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--params", default=str(ROOT / "params.yaml"))
     ap.add_argument("--points", default=str(POINTS))
     ap.add_argument("--table1", default=str(ROOT / "results/table1.csv"))
+    ap.add_argument("--any-data", action="store_true", help="also arms on the first-1M data (not candidates)")
     a = ap.parse_args(argv)
     P = config.load_params(a.params)
     evc = config.from_dict(ev.EvalConfig, P["evaluation"], "evaluation")
     tasks = envs.parse_train_tasks(P["train_tasks"])
     default = committed_default(Path(a.table1), tasks)
     df = check(arm_points(Path(a.points), a.update), default, tasks, a.min_seeds, evc.bootstrap_reps,
-               evc.bootstrap_seed)
+               evc.bootstrap_seed, a.any_data)
     if not len(df):
         raise SystemExit(f"no arm has {a.min_seeds} seeds with a point at {a.update} updates in {a.points}")
     base = " / ".join(f"{short(t)} {v[0]:.0f} [{v[1]:.0f}, {v[2]:.0f}]" for t, v in default.items())
@@ -117,7 +129,7 @@ def main(argv: list[str] | None = None) -> None:
                f"above the default's on {best['rows apart'].item()}" if len(best) else
                "nothing to adopt: no arm is above the default on the mean with its CI apart on "
                f"{ROWS_APART} rows")
-    stem = RESULTS / f"adoption_{a.update // 1000}k"
+    stem = RESULTS / f"adoption_{a.update // 1000}k{'_any_data' if a.any_data else ''}"
     note = (f"\nCommitted default (results/table1.csv, FB, train): {base}. Screen points at {a.update:,} "
             f"updates, seeds' episodes pooled, IQM [95 % CI, {evc.bootstrap_reps:,} stratified-bootstrap "
             f"resamples]. Verdict: {verdict}.\n")
