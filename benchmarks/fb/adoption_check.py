@@ -29,13 +29,11 @@ import pandas as pd
 
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from fb_screen import POINTS, RESULTS, TRAIN_BAR  # noqa: E402  (the screen's own paths and train bar)
 
 from cfb_lib import common, config, envs, evaluation as ev  # noqa: E402
-
-RESULTS = ROOT / "results/fb_screen"
-POINTS = RESULTS / "points"
-TRAIN_BAR = {"reach_top_left": 850, "reach_top_right": 600, "reach_bottom_left": 500, "reach_bottom_right": 300}
-"""the train-context reward-z IQM the issue sets as the goal of an adopted default, per train task"""
 ROWS_APART = 2
 """rows of Table 1's three train rows on which an adopted arm's CI must lie above the committed default's"""
 APART = 0.5
